@@ -1,0 +1,273 @@
+"""The Zenoh side: session configuration, typed publishers and latest-only subscribers.
+
+Embedded default (no router, no multicast): every process is a peer on loopback. Each known node listens on a
+fixed port (`port_base` + its slot) and connects to all the others' ports, retrying quickly, so processes can
+start in any order and a restarted one rejoins within a second. `--connect tcp/HOST:7447` makes the process a
+client of a router instead; `--zenoh-config FILE` (json5) passes a full Zenoh configuration through.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from common.config import ConfigError, option
+from common.keys import STREAMS, Congestion, Keys, Priority, QoS, Stream, check_vehicle
+from common.messages import Message, MessageError, decode, encode
+
+log = logging.getLogger("omnirace.bus")
+
+# Slots of the embedded peer mesh. Tools (spy, status, command, tests) take no slot: they connect to these.
+NODE_SLOTS = ("capture", "handpose", "gesture", "arbiter", "flightlink", "sim", "pilot", "recorder")
+DEFAULT_PORT_BASE = 7450
+ENCODING = "application/msgpack"
+
+_ZENOH_PRIORITY = {
+    Priority.REAL_TIME: zenoh.Priority.REAL_TIME,
+    Priority.INTERACTIVE_HIGH: zenoh.Priority.INTERACTIVE_HIGH,
+    Priority.DATA: zenoh.Priority.DATA,
+}
+_ZENOH_CONGESTION = {Congestion.DROP: zenoh.CongestionControl.DROP, Congestion.BLOCK: zenoh.CongestionControl.BLOCK}
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    vehicle: str = option("drone1", "vehicle id: the <vehicle> in omnirace/<vehicle>/... keys")
+    connect: tuple[str, ...] = option((), "router endpoint(s), e.g. tcp/192.168.1.10:7447: run as a Zenoh client; "
+                                          "empty = embedded peer mode on loopback")
+    listen: tuple[str, ...] = option((), "extra endpoint(s) to listen on (peer mode), e.g. tcp/0.0.0.0:7460")
+    zenoh_config: Path | None = option(None, "a Zenoh json5 configuration file, passed through as it is")
+    port_base: int = option(DEFAULT_PORT_BASE, "first loopback port of the embedded peer mesh (one port per service)")
+    lease_s: float = option(2.0, "Zenoh transport lease in seconds: a hung process's liveliness goes after this")
+
+    def validate(self) -> None:
+        try:
+            check_vehicle(self.vehicle)
+        except ValueError as e:
+            raise ConfigError(f"--vehicle: {e}") from None
+        for ep in (*self.connect, *self.listen):
+            if "/" not in ep:
+                raise ConfigError(f"--connect/--listen endpoint {ep!r} must look like tcp/HOST:PORT")
+        if not 1024 <= self.port_base <= 65535 - len(NODE_SLOTS):
+            raise ConfigError(f"--port-base {self.port_base} must be between 1024 and {65535 - len(NODE_SLOTS)}")
+        if self.zenoh_config is not None and not self.zenoh_config.is_file():
+            raise ConfigError(f"--zenoh-config {self.zenoh_config}: no such file")
+        if not 0.5 <= self.lease_s <= 60:
+            raise ConfigError(f"--lease-s {self.lease_s} must be between 0.5 and 60")
+
+    @property
+    def keys(self) -> Keys:
+        return Keys(self.vehicle)
+
+    @property
+    def embedded(self) -> bool:
+        return not self.connect and self.zenoh_config is None
+
+    def mesh_endpoints(self) -> list[str]:
+        return [f"tcp/127.0.0.1:{self.port_base + i}" for i in range(len(NODE_SLOTS))]
+
+
+def zenoh_config(cfg: BusConfig, node: str | None) -> zenoh.Config:
+    """The Zenoh configuration for one process; `node` names its slot in the embedded mesh (None: a tool)."""
+    conf = zenoh.Config.from_file(str(cfg.zenoh_config)) if cfg.zenoh_config is not None else zenoh.Config()
+
+    def put(path: str, value: Any) -> None:
+        conf.insert_json5(path, json.dumps(value))
+
+    if cfg.zenoh_config is None:
+        put("scouting/multicast/enabled", False)
+        put("transport/link/tx/lease", int(cfg.lease_s * 1000))
+        put("connect/retry", {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5})
+    if cfg.connect:
+        put("mode", "client")
+        put("connect/endpoints", list(cfg.connect))
+        # A client keeps trying its router instead of giving up at start (services may start before it).
+        put("connect/timeout_ms", {"router": -1, "peer": -1, "client": -1})
+        put("connect/exit_on_failure", {"router": False, "peer": False, "client": False})
+    elif cfg.zenoh_config is None:
+        put("mode", "peer")
+        mesh = cfg.mesh_endpoints()
+        mine = mesh[NODE_SLOTS.index(node)] if node in NODE_SLOTS else None
+        put("listen/endpoints", [mine or "tcp/127.0.0.1:0", *cfg.listen])
+        put("connect/endpoints", [ep for ep in mesh if ep != mine])
+        put("connect/exit_on_failure", {"router": False, "peer": False, "client": False})
+    elif cfg.listen:
+        put("listen/endpoints", list(cfg.listen))
+    return conf
+
+
+def open_session(cfg: BusConfig, node: str | None = None) -> zenoh.Session:
+    return zenoh.open(zenoh_config(cfg, node))
+
+
+def wait_for_peers(session: zenoh.Session, timeout: float = 1.5) -> bool:
+    """For short-lived tools: give the mesh a moment to connect; True once a peer or router is linked."""
+    deadline = time.monotonic() + timeout
+    info = session.info
+    while time.monotonic() < deadline:
+        if info.peers_zid() or info.routers_zid():
+            # gossip brings the remaining peers of the mesh shortly after the first one
+            time.sleep(0.2)
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def encoding_for(msg_type: type[Message]) -> zenoh.Encoding:
+    return zenoh.Encoding(ENCODING).with_schema(msg_type.SCHEMA)
+
+
+def schema_of(encoding: zenoh.Encoding | None) -> str | None:
+    """The schema name of an `application/msgpack;<Schema>` encoding."""
+    if encoding is None:
+        return None
+    text = str(encoding)
+    if text.startswith(ENCODING + ";"):
+        return text[len(ENCODING) + 1 :]
+    return None
+
+
+# ---------------------------------------------------------------------------------------------------------
+
+
+class Counters:
+    """Received / published / rejected counts and the last error, shared by a service's threads."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.received = 0
+        self.published = 0
+        self.rejected = 0
+        self.errors = 0
+        self.last_error = ""
+        self._burst_start = 0.0
+        self._burst_last = 0.0
+        self._burst_count = 0
+
+    def add(self, received: int = 0, published: int = 0) -> None:
+        with self._lock:
+            self.received += received
+            self.published += published
+
+    def reject(self, logger: logging.Logger, where: str, reason: str, quiet_s: float = 2.0) -> None:
+        """Count a bad payload; log the first of a burst, and the size of the previous burst when a new one starts."""
+        now = time.monotonic()
+        with self._lock:
+            self.rejected += 1
+            self.last_error = f"{where}: {reason}"
+            new_burst = now - self._burst_last > quiet_s
+            previous = self._burst_count
+            if new_burst:
+                self._burst_count = 0
+                self._burst_start = now
+            self._burst_count += 1
+            self._burst_last = now
+        if new_burst:
+            tail = f" (previous burst: {previous} rejected)" if previous > 1 else ""
+            logger.warning("rejected payload on %s: %s; further rejects in this burst are only counted%s", where, reason, tail)
+
+    def error(self, logger: logging.Logger, where: str, exc: BaseException) -> None:
+        with self._lock:
+            self.errors += 1
+            self.last_error = f"{where}: {type(exc).__name__}: {exc}"
+            first = self.errors == 1 or self.errors % 100 == 0
+        if first:
+            logger.error("error in %s (%d so far): %s", where, self.errors, exc, exc_info=exc)
+
+
+class Publisher:
+    """Typed publisher of one stream with its QoS and encoding."""
+
+    def __init__(self, session: zenoh.Session, key: str, msg_type: type[Message], qos: QoS, counters: Counters | None):
+        self.key = key
+        self.msg_type = msg_type
+        self._counters = counters
+        self._pub = session.declare_publisher(
+            key,
+            encoding=encoding_for(msg_type),
+            congestion_control=_ZENOH_CONGESTION[qos.congestion],
+            priority=_ZENOH_PRIORITY[qos.priority],
+            express=qos.express,
+        )
+
+    def put(self, msg: Message) -> None:
+        if not isinstance(msg, self.msg_type):
+            raise TypeError(f"{self.key} carries {self.msg_type.__name__}, not {type(msg).__name__}")
+        self._pub.put(encode(msg))
+        if self._counters is not None:
+            self._counters.add(published=1)
+
+
+class Bus:
+    """A session plus the typed helpers of one process. Subscriptions run their handler on a worker thread."""
+
+    def __init__(self, session: zenoh.Session, cfg: BusConfig, counters: Counters | None = None,
+                 logger: logging.Logger | None = None):
+        self.session = session
+        self.cfg = cfg
+        self.keys = cfg.keys
+        self.counters = counters or Counters()
+        self.log = logger or log
+        self._threads: list[threading.Thread] = []
+        self._subs: list[Any] = []
+
+    def publisher(self, stream: Stream) -> Publisher:
+        spec = STREAMS[stream]
+        return Publisher(self.session, self.keys.stream(stream), spec.payload, spec.qos, self.counters)
+
+    def subscribe(self, stream: Stream, handler: Callable[[Any], None], *, name: str | None = None) -> None:
+        """Decode each sample of `stream` and call `handler(msg)` on a worker thread.
+
+        Latest-only streams keep one sample (RingChannel(1)): while the handler works, newer samples replace
+        older ones, so a slow consumer sees the newest and never a queue. Bad payloads are counted and dropped.
+        """
+        spec = STREAMS[stream]
+        key = self.keys.stream(stream)
+        channel = zenoh.handlers.RingChannel(1) if spec.qos.latest_only else zenoh.handlers.FifoChannel(64)
+        sub = self.session.declare_subscriber(key, channel)
+        self._subs.append(sub)
+        self._start_worker(name or f"sub-{stream.value}", sub.handler, key, spec.payload, handler)
+
+    def _start_worker(self, name: str, channel: Any, key: str, msg_type: type[Message], handler: Callable) -> None:
+        def loop() -> None:
+            while True:
+                try:
+                    sample = channel.recv()
+                except zenoh.ZError:
+                    return  # the session closed: the service is stopping
+                self.counters.add(received=1)
+                try:
+                    msg = decode(sample.payload.to_bytes(), msg_type)
+                except MessageError as e:
+                    self.counters.reject(self.log, key, str(e))
+                    continue
+                try:
+                    handler(msg)
+                except Exception as e:  # a handler bug must not kill the stream
+                    self.counters.error(self.log, f"handler of {key}", e)
+
+        t = threading.Thread(target=loop, name=name, daemon=True)
+        t.start()
+        self._threads.append(t)
+
+    def join(self, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        for t in self._threads:
+            t.join(max(0.0, deadline - time.monotonic()))
+
+
+@contextlib.contextmanager
+def tool_session(cfg: BusConfig, wait: float = 1.5) -> Iterator[zenoh.Session]:
+    """A short-lived session for CLI tools, given a moment to join the mesh or the router."""
+    with open_session(cfg, None) as session:
+        wait_for_peers(session, wait)
+        yield session

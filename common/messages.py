@@ -1,0 +1,461 @@
+"""Every message that crosses the bus, as typed msgspec structs encoded as plain msgpack maps.
+
+One module owns the structs; `schemas/` is generated from them (`omnirace schemas --write`). Arrays travel as
+raw little-endian bytes with shape and dtype. Decoding validates: a wrong type, an inconsistent array or an
+unknown schema version raises `MessageError` (a `ValueError`), never anything else.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import time
+from typing import Any, ClassVar, TypeVar
+
+import msgspec
+import numpy as np
+
+SCHEMA_VERSION = 1
+NUM_LANDMARKS = 21
+
+
+class MessageError(ValueError):
+    """A payload that cannot be accepted: undecodable, invalid, or of another schema version."""
+
+
+class SchemaVersionError(MessageError):
+    """The payload was written with a schema version this build does not read."""
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Vocabulary
+
+
+class Handedness(enum.StrEnum):
+    LEFT = "left"
+    RIGHT = "right"
+    UNKNOWN = "unknown"
+
+
+class GestureLabel(enum.StrEnum):
+    ONE = "one"
+    TWO = "two"
+    THREE = "three"
+    FOUR = "four"
+    FIVE = "five"
+    OKAY = "okay"
+    ROCK = "rock"
+    THUMBS_UP = "thumbs_up"
+    NONE = "none"
+
+
+class HandLandmark(enum.IntEnum):
+    """MediaPipe's 21 hand landmarks."""
+
+    WRIST = 0
+    THUMB_CMC = 1
+    THUMB_MCP = 2
+    THUMB_IP = 3
+    THUMB_TIP = 4
+    INDEX_MCP = 5
+    INDEX_PIP = 6
+    INDEX_DIP = 7
+    INDEX_TIP = 8
+    MIDDLE_MCP = 9
+    MIDDLE_PIP = 10
+    MIDDLE_DIP = 11
+    MIDDLE_TIP = 12
+    RING_MCP = 13
+    RING_PIP = 14
+    RING_DIP = 15
+    RING_TIP = 16
+    PINKY_MCP = 17
+    PINKY_PIP = 18
+    PINKY_DIP = 19
+    PINKY_TIP = 20
+
+
+class ColorFormat(enum.StrEnum):
+    BGR8 = "bgr8"
+    JPEG = "jpeg"
+
+
+class DepthSource(enum.StrEnum):
+    """Where a hand's metric coordinates come from."""
+
+    DEPTH = "depth"  # aligned depth image, deprojected with the colour intrinsics
+    PALM_SIZE = "palm_size"  # pinhole estimate from the apparent palm size, orientation from world landmarks
+    NONE = "none"
+
+
+class CommandSource(enum.StrEnum):
+    ARBITER = "arbiter"
+    CONSOLE = "console"
+
+
+class Action(enum.StrEnum):
+    NONE = "none"  # only the continuous setpoint
+    HOVER = "hover"
+    ARM = "arm"
+    DISARM = "disarm"
+    TAKEOFF = "takeoff"
+    LAND = "land"
+    SET_MODE = "set_mode"
+
+
+class LinkState(enum.StrEnum):
+    CONNECTING = "connecting"
+    CONNECTED = "connected"
+    LOST = "lost"
+
+
+class ServiceState(enum.StrEnum):
+    STARTING = "starting"
+    RUNNING = "running"
+    DEGRADED = "degraded"
+    STOPPING = "stopping"
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Building blocks
+
+
+class Header(msgspec.Struct, kw_only=True):
+    """Carried by every payload so that any subscriber can measure end-to-end latency.
+
+    Times are wall-clock seconds (`time.time()`), comparable between processes and, with NTP, machines.
+    `stamps` maps a stage (service name) to the time it finished its work on this message's lineage.
+    """
+
+    version: int = SCHEMA_VERSION
+    seq: int = 0
+    capture_time: float = 0.0
+    stamps: dict[str, float] = {}
+
+    def stamped(self, stage: str, seq: int, now: float | None = None) -> Header:
+        """The header of a message derived from this one, finished by `stage` now."""
+        stamps = dict(self.stamps)
+        stamps[stage] = time.time() if now is None else now
+        return Header(seq=seq, capture_time=self.capture_time, stamps=stamps)
+
+
+def new_header(stage: str, seq: int, capture_time: float | None = None) -> Header:
+    """The header of a message that starts a lineage (a captured frame, a console command)."""
+    now = time.time()
+    return Header(seq=seq, capture_time=now if capture_time is None else capture_time, stamps={stage: now})
+
+
+_DTYPES = {"<f4": np.float32, "<f8": np.float64, "<u2": np.uint16, "|u1": np.uint8, "|b1": np.bool_}
+MAX_ARRAY_BYTES = 64 * 1024 * 1024
+
+
+class Array(msgspec.Struct, kw_only=True):
+    """An n-d array as raw little-endian bytes."""
+
+    data: bytes
+    shape: list[int]
+    dtype: str
+
+    def __post_init__(self) -> None:
+        if self.dtype not in _DTYPES:
+            raise ValueError(f"unsupported dtype {self.dtype!r} (expected one of {sorted(_DTYPES)})")
+        if any(d < 0 for d in self.shape) or len(self.shape) > 4:
+            raise ValueError(f"bad array shape {self.shape}")
+        count = math.prod(self.shape)
+        expected = count * np.dtype(_DTYPES[self.dtype]).itemsize
+        if expected > MAX_ARRAY_BYTES or len(self.data) != expected:
+            raise ValueError(f"array of shape {self.shape} {self.dtype} needs {expected} bytes, got {len(self.data)}")
+
+    @classmethod
+    def of(cls, arr: np.ndarray) -> Array:
+        dt = np.dtype(arr.dtype).newbyteorder("<") if arr.dtype.byteorder not in "|" else arr.dtype
+        a = np.ascontiguousarray(arr, dtype=dt)
+        return cls(data=a.tobytes(), shape=list(a.shape), dtype=a.dtype.str)
+
+    def numpy(self) -> np.ndarray:
+        """A read-only view on the bytes (no copy)."""
+        return np.frombuffer(self.data, dtype=self.dtype).reshape(self.shape)
+
+
+def _check_shape(name: str, arr: Array | None, shape: tuple[int, ...], dtype: str) -> None:
+    if arr is None:
+        return
+    if tuple(arr.shape) != shape or arr.dtype != dtype:
+        raise ValueError(f"{name} must be {dtype} of shape {list(shape)}, got {arr.dtype} {arr.shape}")
+
+
+class Intrinsics(msgspec.Struct, kw_only=True):
+    """Pinhole intrinsics of the colour image, in pixels."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    def __post_init__(self) -> None:
+        vals = (self.fx, self.fy, self.cx, self.cy)
+        if self.width <= 0 or self.height <= 0 or not all(map(math.isfinite, vals)) or self.fx <= 0 or self.fy <= 0:
+            raise ValueError(f"bad intrinsics {self}")
+
+    @classmethod
+    def from_fov(cls, width: int, height: int, hfov_deg: float) -> Intrinsics:
+        fx = (width / 2) / math.tan(math.radians(hfov_deg) / 2)
+        return cls(width=width, height=height, fx=fx, fy=fx, cx=width / 2, cy=height / 2)
+
+
+class PalmPose(msgspec.Struct, kw_only=True):
+    """The palm frame of ARCHITECTURE §5 in the camera frame (x right, y down, z forward).
+
+    Angles in radians. `valid` is false with a `reason` when the points were degenerate; the other fields are
+    then zeros and must not be used.
+    """
+
+    valid: bool
+    reason: str = ""
+    quaternion: list[float] = msgspec.field(default_factory=lambda: [1.0, 0.0, 0.0, 0.0])  # w, x, y, z
+    roll: float = 0.0
+    pitch: float = 0.0
+    yaw: float = 0.0
+    position: list[float] = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.0])  # M, metres
+
+    def __post_init__(self) -> None:
+        if len(self.quaternion) != 4 or len(self.position) != 3:
+            raise ValueError("quaternion needs 4 values and position 3")
+        if self.valid and not all(map(math.isfinite, [*self.quaternion, *self.position, self.roll, self.pitch, self.yaw])):
+            raise ValueError("a valid pose must be finite")
+
+
+class Setpoint(msgspec.Struct, kw_only=True):
+    """Continuous demand in the body frame: metres per second and radians per second (FRD: +down)."""
+
+    forward: float = 0.0
+    right: float = 0.0
+    down: float = 0.0
+    yaw_rate: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not all(map(math.isfinite, (self.forward, self.right, self.down, self.yaw_rate))):
+            raise ValueError("setpoint must be finite")
+
+    def is_zero(self) -> bool:
+        return self.forward == 0.0 and self.right == 0.0 and self.down == 0.0 and self.yaw_rate == 0.0
+
+
+class Outcome(msgspec.Struct, kw_only=True):
+    """What became of a discrete action, as flightlink saw the autopilot answer it."""
+
+    command_id: int
+    source: CommandSource
+    action: Action
+    ok: bool
+    message: str
+    time: float
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Payloads
+
+
+class Message(msgspec.Struct, kw_only=True):
+    header: Header = msgspec.field(default_factory=Header)
+    SCHEMA: ClassVar[str]
+
+
+class Frame(Message):
+    """One camera frame: colour (raw BGR or JPEG), optional aligned depth, intrinsics."""
+
+    SCHEMA: ClassVar[str] = "Frame"
+    source: str
+    width: int
+    height: int
+    color_format: ColorFormat
+    color: Array | None = None  # uint8 HxWx3 BGR, when color_format is bgr8
+    jpeg: bytes | None = None  # when color_format is jpeg
+    depth: Array | None = None  # uint16 HxW, depth units; 0 = unknown
+    depth_scale: float = 0.001  # metres per depth unit
+    intrinsics: Intrinsics | None = None
+
+    def __post_init__(self) -> None:
+        if self.width <= 0 or self.height <= 0:
+            raise ValueError(f"bad frame size {self.width}x{self.height}")
+        if self.color_format is ColorFormat.BGR8:
+            if self.color is None:
+                raise ValueError("bgr8 frame without colour")
+            _check_shape("color", self.color, (self.height, self.width, 3), "|u1")
+        elif not self.jpeg:
+            raise ValueError("jpeg frame without jpeg bytes")
+        _check_shape("depth", self.depth, (self.height, self.width), "<u2")
+
+
+class Hand(Message):
+    """The operator's hand in one frame. Landmarks in MediaPipe order (see `HandLandmark`)."""
+
+    SCHEMA: ClassVar[str] = "Hand"
+    detected: bool
+    handedness: Handedness = Handedness.UNKNOWN
+    score: float = 0.0
+    image_width: int = 0
+    image_height: int = 0
+    landmarks_px: Array | None = None  # float32 21x2: u, v in pixels
+    landmarks_m: Array | None = None  # float32 21x3: camera frame, metres
+    valid: Array | None = None  # bool 21: metric coordinates known for this landmark
+    depth_source: DepthSource = DepthSource.NONE
+    pose: PalmPose | None = None
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.score <= 1.0:
+            raise ValueError(f"score {self.score} outside [0, 1]")
+        _check_shape("landmarks_px", self.landmarks_px, (NUM_LANDMARKS, 2), "<f4")
+        _check_shape("landmarks_m", self.landmarks_m, (NUM_LANDMARKS, 3), "<f4")
+        _check_shape("valid", self.valid, (NUM_LANDMARKS,), "|b1")
+        if self.detected and self.landmarks_px is None:
+            raise ValueError("a detected hand needs landmarks_px")
+
+
+class Gesture(Message):
+    """The gesture classifier's verdict on one `Hand`."""
+
+    SCHEMA: ClassVar[str] = "Gesture"
+    label: GestureLabel
+    confidence: float
+    probabilities: dict[GestureLabel, float] = {}
+    hand_detected: bool = True
+    handedness: Handedness = Handedness.UNKNOWN
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.confidence <= 1.0:
+            raise ValueError(f"confidence {self.confidence} outside [0, 1]")
+        if any(not 0.0 <= p <= 1.0 for p in self.probabilities.values()):
+            raise ValueError("probabilities outside [0, 1]")
+
+
+class Command(Message):
+    """What the vehicle should do now. Published at a steady rate: silence means the sender is gone.
+
+    `setpoint` is the continuous demand; `action` a discrete one, identified by `command_id` so that a
+    receiver executes it once however often it is repeated. `state` and `note` say why (e.g. "CONTROL",
+    "speed 3", "hand lost").
+    """
+
+    SCHEMA: ClassVar[str] = "Command"
+    source: CommandSource
+    action: Action = Action.NONE
+    command_id: int = 0
+    setpoint: Setpoint = msgspec.field(default_factory=Setpoint)
+    height: float = 0.0  # take-off height, metres
+    mode: str = ""  # set_mode: an ArduCopter mode name
+    speed: int = 1
+    state: str = ""
+    note: str = ""
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(self.height) or self.height < 0:
+            raise ValueError(f"bad take-off height {self.height}")
+
+
+class Telemetry(Message):
+    """The vehicle as flightlink last heard it."""
+
+    SCHEMA: ClassVar[str] = "Telemetry"
+    link: LinkState
+    armed: bool = False
+    mode: str = ""
+    mode_number: int = -1
+    airborne: bool = False
+    has_position: bool = False
+    position_ned: list[float] = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.0])
+    velocity_ned: list[float] = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.0])
+    attitude: list[float] = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.0])  # roll, pitch, yaw in radians
+    battery_voltage: float = 0.0
+    battery_remaining: int = -1  # percent, -1 unknown
+    heartbeat_age: float = -1.0  # seconds since the last heartbeat, -1 never
+    status_text: str = ""
+    following: str = ""  # the command source flightlink follows now
+    outcomes: list[Outcome] = []  # the latest few, newest last
+
+
+class ServiceStatus(Message):
+    """A service's answer on its status queryable."""
+
+    SCHEMA: ClassVar[str] = "ServiceStatus"
+    service: str
+    vehicle: str
+    state: ServiceState
+    pid: int
+    uptime: float
+    received: int = 0
+    published: int = 0
+    rejected: int = 0
+    last_error: str = ""
+    details: dict[str, Any] = {}
+
+
+MESSAGE_TYPES: tuple[type[Message], ...] = (Frame, Hand, Gesture, Command, Telemetry, ServiceStatus)
+BY_SCHEMA: dict[str, type[Message]] = {t.SCHEMA: t for t in MESSAGE_TYPES}
+
+# ---------------------------------------------------------------------------------------------------------
+# Codec
+
+M = TypeVar("M", bound=Message)
+
+
+class _PeekHeader(msgspec.Struct):
+    version: Any = None
+
+
+class _Peek(msgspec.Struct):
+    header: _PeekHeader | None = None
+
+
+_encoder = msgspec.msgpack.Encoder()
+_peek = msgspec.msgpack.Decoder(_Peek)
+_decoders: dict[type, msgspec.msgpack.Decoder] = {t: msgspec.msgpack.Decoder(t) for t in MESSAGE_TYPES}
+
+
+def encode(msg: Message) -> bytes:
+    return _encoder.encode(msg)
+
+
+def decode(data: bytes | bytearray | memoryview, cls: type[M]) -> M:
+    """Decode and validate one payload, or raise `MessageError` saying why."""
+    try:
+        peek = _peek.decode(data)
+    except (msgspec.DecodeError, msgspec.ValidationError) as e:
+        raise MessageError(f"not a {cls.SCHEMA} msgpack map: {e}") from None
+    version = peek.header.version if peek.header is not None else None
+    if version != SCHEMA_VERSION:
+        raise SchemaVersionError(f"{cls.SCHEMA} payload has schema version {version!r}, this build reads {SCHEMA_VERSION}")
+    try:
+        return _decoders[cls].decode(data)
+    except (msgspec.DecodeError, msgspec.ValidationError) as e:
+        raise MessageError(f"invalid {cls.SCHEMA}: {e}") from None
+
+
+def to_builtins(msg: Message) -> Any:
+    """A JSON-friendly view: arrays become nested lists, bytes their length."""
+
+    def enc_hook(obj: Any) -> Any:
+        raise TypeError(type(obj))
+
+    def conv(o: Any) -> Any:
+        if isinstance(o, Array):
+            return o.numpy().tolist()
+        if isinstance(o, bytes | bytearray):
+            return f"<{len(o)} bytes>"
+        if isinstance(o, msgspec.Struct):
+            return {f: conv(getattr(o, f)) for f in o.__struct_fields__}
+        if isinstance(o, dict):
+            return {str(k): conv(v) for k, v in o.items()}
+        if isinstance(o, list | tuple):
+            return [conv(v) for v in o]
+        if isinstance(o, enum.Enum):
+            return o.value
+        return o
+
+    return msgspec.to_builtins(conv(msg), enc_hook=enc_hook)
+
+
+def json_schema(cls: type[Message]) -> dict[str, Any]:
+    return msgspec.json.schema(cls)

@@ -1,0 +1,1 @@
+"""The five OmniRace services, one package each."""
