@@ -144,3 +144,13 @@ def payload_for_key(key: str) -> type[Message] | None:
     if len(parts) == 4 and parts[0] == ROOT and parts[2] == "status":
         return ServiceStatus
     return None
+
+
+def key_table() -> list[tuple[str, str, str]]:
+    """(key template, payload, behaviour) rows of ARCHITECTURE §2, for documentation."""
+    prefix = f"{ROOT}/<vehicle>"
+    rows = [(f"{prefix}/{s.stream.value}", s.payload.SCHEMA, s.behaviour) for s in STREAMS.values()]
+    rows.append((f"{prefix}/alive/<service>", "liveliness token",
+                 "a dead process disappears in milliseconds (kill -9), a hung one after the lease"))
+    rows.append((f"{prefix}/status/<service>", "queryable -> ServiceStatus", "on demand"))
+    return rows

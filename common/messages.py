@@ -433,15 +433,17 @@ def decode(data: bytes | bytearray | memoryview, cls: type[M]) -> M:
         raise MessageError(f"invalid {cls.SCHEMA}: {e}") from None
 
 
-def to_builtins(msg: Message) -> Any:
-    """A JSON-friendly view: arrays become nested lists, bytes their length."""
+def to_builtins(msg: Message, max_array: int = 256) -> Any:
+    """A JSON-friendly view: small arrays become nested lists, larger ones and bytes a summary."""
 
     def enc_hook(obj: Any) -> Any:
         raise TypeError(type(obj))
 
     def conv(o: Any) -> Any:
         if isinstance(o, Array):
-            return o.numpy().tolist()
+            if math.prod(o.shape) <= max_array:
+                return o.numpy().tolist()
+            return {"shape": o.shape, "dtype": o.dtype, "bytes": len(o.data)}
         if isinstance(o, bytes | bytearray):
             return f"<{len(o)} bytes>"
         if isinstance(o, msgspec.Struct):
