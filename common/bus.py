@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -103,6 +104,24 @@ def zenoh_config(cfg: BusConfig, node: str | None) -> zenoh.Config:
     elif cfg.listen:
         put("listen/endpoints", list(cfg.listen))
     return conf
+
+
+def find_free_port_base(span: int = len(NODE_SLOTS)) -> int:
+    """A run of `span` free loopback TCP ports, so a private mesh (tests, benchmarks) never joins another one."""
+    for _ in range(200):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            base = s.getsockname()[1]
+        if base + span >= 65535:
+            continue
+        try:
+            for port in range(base, base + span):
+                with socket.socket() as s:
+                    s.bind(("127.0.0.1", port))
+        except OSError:
+            continue
+        return base
+    raise RuntimeError("no free range of loopback ports")
 
 
 def open_session(cfg: BusConfig, node: str | None = None) -> zenoh.Session:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -15,31 +14,10 @@ from pathlib import Path
 
 import zenoh
 
-from common.bus import NODE_SLOTS, BusConfig, open_session
+from common.bus import BusConfig, find_free_port_base, open_session
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("OMNIRACE_SHARED", REPO.parent / "shared")).resolve()
-
-
-def free_port_base(span: int = len(NODE_SLOTS)) -> int:
-    """A run of `span` free loopback TCP ports, so parallel test runs never join each other's mesh."""
-    for _ in range(200):
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            base = s.getsockname()[1]
-        if base + span >= 65535:
-            continue
-        ok = True
-        for p in range(base, base + span):
-            with socket.socket() as s:
-                try:
-                    s.bind(("127.0.0.1", p))
-                except OSError:
-                    ok = False
-                    break
-        if ok:
-            return base
-    raise RuntimeError("no free port range")
 
 
 def service_env(port_base: int, vehicle: str = "test", **extra: str) -> dict[str, str]:
@@ -95,7 +73,7 @@ class Mesh:
     """One private embedded mesh: start services in it and open tool sessions on it."""
 
     def __init__(self, vehicle: str = "test"):
-        self.port_base = free_port_base()
+        self.port_base = find_free_port_base()
         self.vehicle = vehicle
         self.cfg = BusConfig(vehicle=vehicle, port_base=self.port_base)
         self.procs: list[ServiceProcess] = []

@@ -22,11 +22,11 @@ __all__ = ["HandDetection", "Landmarker", "ModelMissingError", "resolve_model_pa
 
 log = logging.getLogger("omnirace.handpose.landmarker")
 
-# MediaPipe's hand landmark model labels handedness as if the image were mirrored (a selfie view), in the
-# Tasks API too: on un-mirrored photos its "Left" is the subject's right hand. Checked against the chirality of
-# the metric world landmarks on the real photos of ../shared/data/hands (tests/test_handpose_photos.py), so the
-# label is flipped here, once, at the boundary.
-MEDIAPIPE_LABEL_TO_HAND = {"Left": Handedness.RIGHT, "Right": Handedness.LEFT}
+# MediaPipe Tasks labels the hand as it appears in an un-mirrored image (unlike the legacy API, which assumed a
+# selfie view). Checked on the real photos of ../shared/data/hands against the chirality of the metric world
+# landmarks (fingertips lie on the side AB x AC points to only for a right hand; tests/test_handpose_photos.py),
+# so the labels map through unchanged. A mirrored source must flip its image, not this table.
+MEDIAPIPE_LABEL_TO_HAND = {"Right": Handedness.RIGHT, "Left": Handedness.LEFT}
 
 
 class Landmarker:
