@@ -85,9 +85,7 @@ def _child(ns: argparse.Namespace) -> int:
         with open_session(cfg, "capture") as session:
             bus = Bus(session, cfg)
             pub = bus.publisher(Stream.HAND if ns.kind == "hand" else Stream.FRAME)
-            matched = time.monotonic() + 20
-            while not pub._pub.matching_status and time.monotonic() < matched:
-                time.sleep(0.01)
+            pub.wait_matched(20)
             _pace(ns, lambda i: pub.put(_restamp(make(i))))
             time.sleep(0.3)  # let the last samples drain before the session closes
         return 0

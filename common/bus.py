@@ -218,6 +218,15 @@ class Publisher:
             express=qos.express,
         )
 
+    def wait_matched(self, timeout: float) -> bool:
+        """Block until a subscriber of this key is known (True) or `timeout` passes (False)."""
+        matched = threading.Event()
+        listener = self._pub.declare_matching_listener(lambda status: matched.set() if status.matching else None)
+        try:
+            return bool(self._pub.matching_status) or matched.wait(timeout)
+        finally:
+            listener.undeclare()
+
     def put(self, msg: Message) -> None:
         if not isinstance(msg, self.msg_type):
             raise TypeError(f"{self.key} carries {self.msg_type.__name__}, not {type(msg).__name__}")

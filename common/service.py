@@ -147,8 +147,12 @@ class ServiceContext:
                 self.log.warning("while stopping: %s", e)
 
 
-def run_service(name: str, cfg: Any, bus_cfg: BusConfig, setup: Callable[[ServiceContext], None]) -> int:
-    """Run one service until SIGTERM/SIGINT or a fatal error; returns the process exit code."""
+def run_service(name: str, cfg: Any, bus_cfg: BusConfig, setup: Callable[[ServiceContext], None],
+                node: str | None = None) -> int:
+    """Run one service until SIGTERM/SIGINT or a fatal error; returns the process exit code.
+
+    `node` is the slot in the embedded mesh (default: the service name).
+    """
     setup_logging()
     log = logging.getLogger(f"omnirace.{name}")
     log.info("config: %s", describe(cfg))
@@ -162,7 +166,7 @@ def run_service(name: str, cfg: Any, bus_cfg: BusConfig, setup: Callable[[Servic
     started = time.time()
     code = 0
     try:
-        with open_session(bus_cfg, name) as session:
+        with open_session(bus_cfg, node or name) as session:
             bus = Bus(session, bus_cfg, logger=log)
             ctx = ServiceContext(name, cfg, bus, stop, log)
 

@@ -20,7 +20,17 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.geometry import is_rotation, matrix_to_quaternion, matrix_to_rpy
-from common.messages import NUM_LANDMARKS, Array, DepthSource, Hand, Handedness, Header, HandLandmark, Intrinsics, PalmPose
+from common.messages import (
+    NUM_LANDMARKS,
+    Array,
+    DepthSource,
+    Hand,
+    Handedness,
+    HandLandmark,
+    Header,
+    Intrinsics,
+    PalmPose,
+)
 
 STAGE = "handpose"
 A_IDX, B_IDX, C_IDX = HandLandmark.WRIST, HandLandmark.INDEX_MCP, HandLandmark.PINKY_MCP

@@ -145,3 +145,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"omnirace models path: {e}", file=sys.stderr)
         return 1
     return 0
+
+
+def ensure_model(explicit: Path | None = None) -> Path:
+    """The model the services would use, fetching it into the cache first if there is none (the set-up step)."""
+    try:
+        return resolve_model_path(explicit)
+    except ModelMissingError:
+        if explicit is not None or os.environ.get(HAND_MODEL_ENV, "").strip():
+            raise
+    return fetch()

@@ -1,0 +1,5 @@
+import sys
+
+from services.arbiter.main import main
+
+sys.exit(main())

@@ -1,0 +1,523 @@
+"""The arbiter's pure core: gestures + hand + telemetry + liveliness in, one `Command` out (ARCHITECTURE §6).
+
+No bus here: the shell feeds messages and liveliness events in and publishes `command()` at a steady rate (and
+at once whenever an input changed the output). Time comes from injectable clocks, so every rule can be tested
+with a fake clock: `clock` (monotonic seconds) drives all timers, `wall` (epoch seconds) is only compared with
+the capture time in message headers.
+
+State: DISARMED / ARMED (on the ground), TAKING_OFF, FLYING (hovering, gestures are commands), CONTROL (the
+hand flies), LANDING. What telemetry says wins: a vehicle that is not airborne gets no setpoints, whatever the
+arbiter believed.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from common.config import ConfigError, option
+from common.messages import (
+    Action,
+    Command,
+    CommandSource,
+    Gesture,
+    GestureLabel,
+    Hand,
+    Header,
+    LinkState,
+    Setpoint,
+    Telemetry,
+    new_header,
+)
+from services.arbiter.control import ControlMapping, PoseMapper
+from services.arbiter.grammar import MAX_SPEED, MIN_SPEED, Grammar, Phase, Rule, RuleAction
+
+log = logging.getLogger("omnirace.arbiter.core")
+
+STAGE = "arbiter"
+PERCEPTION_SERVICES = ("capture", "handpose", "gesture")
+FLIGHTLINK = "flightlink"
+_ZERO = Setpoint()
+_DISCRETE = {
+    RuleAction.ARM: Action.ARM,
+    RuleAction.DISARM: Action.DISARM,
+    RuleAction.TAKEOFF: Action.TAKEOFF,
+    RuleAction.LAND: Action.LAND,
+    RuleAction.HOVER: Action.HOVER,
+}
+_AIRBORNE_PHASES = (Phase.FLYING, Phase.CONTROL)
+
+
+@dataclass(frozen=True)
+class SafetyRules:
+    """Timeouts of the safety rules; flattened into the arbiter's flags."""
+
+    stale_s: float = option(0.15, "hover when no fresh hand or gesture message arrived for this long, seconds")
+    max_age_s: float = option(0.5, "a hand/gesture captured longer ago than this is stale on arrival, seconds "
+                                   "(0 = do not check; needs synchronised clocks between machines)")
+    telemetry_stale_s: float = option(1.0, "telemetry older than this means the vehicle's state is unknown, seconds")
+    control_timeout_s: float = option(1.0, "perception stale this long in CONTROL leaves CONTROL (the operator "
+                                           "re-enters it), seconds")
+    stale_land_s: float = option(5.0, "land when perception stays stale or a perception service stays gone this "
+                                      "long while flying, seconds")
+    lost_land_s: float = option(10.0, "land when the hand stays out of view this long while flying, seconds")
+    action_repeat_s: float = option(1.0, "repeat a discrete action with its id this long unless its outcome "
+                                         "arrives first, seconds")
+    takeoff_timeout_s: float = option(20.0, "give up a take-off that is not airborne after this long, seconds")
+    landed_settle_s: float = option(3.0, "after touchdown, still armed this long: back to ARMED, seconds")
+
+    def validate(self) -> None:
+        if not 0.02 <= self.stale_s <= 2.0:
+            raise ConfigError(f"--stale-s {self.stale_s}: must be 0.02..2 seconds")
+        if not 0 <= self.max_age_s <= 10:
+            raise ConfigError(f"--max-age-s {self.max_age_s}: must be 0..10 seconds")
+        if not 0.1 <= self.telemetry_stale_s <= 10:
+            raise ConfigError(f"--telemetry-stale-s {self.telemetry_stale_s}: must be 0.1..10 seconds")
+        for flag, v in (("--control-timeout-s", self.control_timeout_s), ("--stale-land-s", self.stale_land_s),
+                        ("--lost-land-s", self.lost_land_s), ("--action-repeat-s", self.action_repeat_s),
+                        ("--takeoff-timeout-s", self.takeoff_timeout_s), ("--landed-settle-s", self.landed_settle_s)):
+            if not 0 < v <= 600:
+                raise ConfigError(f"{flag} {v}: must be in (0, 600] seconds")
+
+
+@dataclass
+class _Pending:
+    action: Action
+    command_id: int
+    since: float
+    why: str
+    height: float = 0.0
+
+
+@dataclass
+class _Hold:
+    """The gesture being held now and whether it already counted."""
+
+    label: GestureLabel | None = None
+    since: float = 0.0
+    counted: bool = False
+    last: float = -math.inf
+
+
+class Arbiter:
+    """The state machine. Not thread-safe: the shell serialises calls."""
+
+    def __init__(
+        self,
+        grammar: Grammar,
+        mapping: ControlMapping | None = None,
+        safety: SafetyRules | None = None,
+        *,
+        takeoff_height: float = 2.0,
+        speed: int = 1,
+        clock: Callable[[], float] = time.monotonic,
+        wall: Callable[[], float] = time.time,
+        first_command_id: int | None = None,
+    ):
+        if not MIN_SPEED <= speed <= MAX_SPEED:
+            raise ValueError(f"speed coefficient {speed} outside {MIN_SPEED}..{MAX_SPEED}")
+        self.grammar = grammar
+        self.mapping = mapping or ControlMapping()
+        self.safety = safety or SafetyRules()
+        self.takeoff_height = takeoff_height
+        self.clock = clock
+        self.wall = wall
+        self.speed = speed
+        self.phase = Phase.DISARMED
+        self.mapper = PoseMapper(self.mapping)
+        # Ids start from the wall clock in milliseconds: flightlink executes each (source, id) once, so a
+        # restarted arbiter must never reuse an id it sent before.
+        self._next_id = int(wall() * 1000) if first_command_id is None else first_command_id
+        self._issued: dict[int, Action] = {}
+        self._pending: _Pending | None = None
+        self.last_action = ""
+        self.last_action_why = ""
+        self._note = "waiting for telemetry"
+        self._control_note = ""
+        self._demand = _ZERO
+        self._lineage: Header | None = None
+        # inputs
+        self._tele: Telemetry | None = None
+        self._tele_time = -math.inf
+        self._hand: Hand | None = None
+        self._hand_time = -math.inf
+        self._hand_t = 0.0
+        self._gesture: Gesture | None = None
+        self._gesture_time = -math.inf
+        self._hand_lost_since: float | None = None
+        self._bad_since: float | None = None
+        self._alive: dict[str, bool] = {}
+        # grammar
+        self._hold = _Hold()
+        self._history: list[tuple[GestureLabel, float]] = []
+        self._cooldown_until = -math.inf
+        # phase timers
+        self._takeoff_since = 0.0
+        self._landing_since = 0.0
+        self._ground_since: float | None = None
+
+    # ------------------------------------------------------------------------------------------------------
+    # inputs: each returns True when the output changed, so the shell publishes at once instead of at the tick
+
+    def on_hand(self, hand: Hand) -> bool:
+        before = self._signature()
+        now = self.clock()
+        if self._too_old(hand.header):
+            self._evaluate(now)
+            return self._signature() != before
+        if now - self._hand_time > self.safety.stale_s:
+            self.mapper.restart_filters()  # a gap: the filters' derivative is meaningless
+        self._hand, self._hand_time, self._lineage = hand, now, hand.header
+        self._hand_t = hand.header.capture_time if hand.header.capture_time > 0 else self.wall()
+        if hand.detected:
+            self._hand_lost_since = None
+        elif self._hand_lost_since is None:
+            self._hand_lost_since = now
+        self._evaluate(now)
+        return self._signature() != before
+
+    def on_gesture(self, gesture: Gesture) -> bool:
+        before = self._signature()
+        now = self.clock()
+        t = self.grammar.timing
+        usable = (
+            gesture.hand_detected
+            and gesture.label is not GestureLabel.NONE
+            and gesture.confidence >= t.min_confidence
+            and not self._too_old(gesture.header)
+        )
+        label = gesture.label if usable else None
+        hold = self._hold
+        # a different label, an unusable frame or a gap in the stream restarts the hold: one frame never counts
+        if label != hold.label or now - hold.last > self.safety.stale_s:
+            self._hold = hold = _Hold(label=label, since=now)
+        hold.last = now
+        if not self._too_old(gesture.header):
+            self._gesture, self._gesture_time, self._lineage = gesture, now, gesture.header
+        if hold.label is not None and not hold.counted and now - hold.since >= t.hold_s - 1e-9:
+            hold.counted = True
+            self._token(hold.label, now)
+        self._evaluate(now)
+        return self._signature() != before
+
+    def on_telemetry(self, tele: Telemetry) -> bool:
+        before = self._signature()
+        now = self.clock()
+        self._tele, self._tele_time = tele, now
+        for out in tele.outcomes:
+            if out.source is not CommandSource.ARBITER or out.command_id not in self._issued:
+                continue
+            action = self._issued.pop(out.command_id)
+            self._on_outcome(action, out.command_id, out.ok, out.message, now)
+        self._evaluate(now)
+        return self._signature() != before
+
+    def service_alive(self, service: str, alive: bool) -> bool:
+        """A liveliness token appeared (True) or disappeared (False)."""
+        before = self._signature()
+        now = self.clock()
+        previous = self._alive.get(service)
+        self._alive[service] = alive
+        if previous is not None and previous != alive:
+            log.warning("service %s %s", service, "is back" if alive else "is gone")
+            if service in PERCEPTION_SERVICES:
+                self._note = f"{service} {'back' if alive else 'gone'}"
+        self._evaluate(now)
+        return self._signature() != before
+
+    # ------------------------------------------------------------------------------------------------------
+    # output
+
+    def command(self, seq: int) -> Command:
+        now = self.clock()
+        self._evaluate(now)
+        if self._lineage is not None:
+            header = self._lineage.stamped(STAGE, seq, self.wall())
+        else:
+            header = new_header(STAGE, seq)
+        pending = self._pending
+        return Command(
+            header=header,
+            source=CommandSource.ARBITER,
+            action=pending.action if pending else Action.NONE,
+            command_id=pending.command_id if pending else 0,
+            setpoint=self._setpoint(),
+            height=pending.height if pending else 0.0,
+            speed=self.speed,
+            state=self.phase.name,
+            note=self.note,
+        )
+
+    @property
+    def note(self) -> str:
+        if self._pending is not None:
+            return f"{self._pending.action.value}: {self._pending.why}"
+        if self.phase is Phase.CONTROL:
+            return self._control_note
+        return self._note
+
+    def status(self) -> dict[str, Any]:
+        return {
+            "mode": self.phase.name,
+            "speed": self.speed,
+            "last_action": self.last_action,
+            "last_action_why": self.last_action_why,
+            "note": self.note,
+            "summary": f"{self.phase.name}, speed {self.speed}",
+            "pending_action": self._pending.action.value if self._pending else "",
+            "services": {k: ("alive" if v else "gone") for k, v in sorted(self._alive.items())},
+            "neutral_pose": list(self.mapper.neutral) if self.mapper.neutral else None,
+        }
+
+    # ------------------------------------------------------------------------------------------------------
+    # internals
+
+    def _signature(self) -> tuple:
+        sp = self._setpoint()
+        p = self._pending
+        return (self.phase, self.speed, p.command_id if p else 0, sp.forward, sp.right, sp.down, sp.yaw_rate)
+
+    def _setpoint(self) -> Setpoint:
+        if self.phase is not Phase.CONTROL or not self._airborne():
+            return _ZERO
+        return self._demand
+
+    def _too_old(self, header: Header) -> bool:
+        max_age = self.safety.max_age_s
+        return max_age > 0 and header.capture_time > 0 and self.wall() - header.capture_time > max_age
+
+    def _airborne(self) -> bool:
+        return self._tele is not None and self._tele.airborne
+
+    def _telemetry_ok(self, now: float) -> bool:
+        return (
+            self._tele is not None
+            and now - self._tele_time <= self.safety.telemetry_stale_s
+            and self._tele.link is LinkState.CONNECTED
+        )
+
+    def _link_refusal(self, now: float) -> str:
+        """Why the vehicle cannot be commanded now, or ''."""
+        if not self._alive.get(FLIGHTLINK, False):
+            return "flightlink absent"
+        if self._tele is None or now - self._tele_time > self.safety.telemetry_stale_s:
+            return "no fresh telemetry"
+        if self._tele.link is not LinkState.CONNECTED:
+            return f"autopilot link {self._tele.link.value}"
+        return ""
+
+    def _lost_services(self) -> list[str]:
+        return [s for s in PERCEPTION_SERVICES if self._alive.get(s) is False]
+
+    def _perception_problem(self, now: float) -> str:
+        lost = self._lost_services()
+        if lost:
+            return f"{', '.join(lost)} gone"
+        if now - self._hand_time > self.safety.stale_s:
+            return "hand stream stale"
+        if now - self._gesture_time > self.safety.stale_s:
+            return "gesture stream stale"
+        return ""
+
+    def _gesture_flies(self, now: float) -> bool:
+        g = self._gesture
+        return (
+            g is not None
+            and now - self._gesture_time <= self.safety.stale_s
+            and g.hand_detected
+            and g.label is self.grammar.control.fly
+            and g.confidence >= self.grammar.timing.min_confidence
+        )
+
+    def _evaluate(self, now: float) -> None:
+        """Apply telemetry, timeouts and the safety rules; then recompute the CONTROL demand."""
+        s = self.safety
+        self._follow_telemetry(now)
+        if self._pending is not None and now - self._pending.since > s.action_repeat_s:
+            self._pending = None
+        problem = self._perception_problem(now)
+        if problem:
+            if self._bad_since is None:
+                self._bad_since = now
+        else:
+            self._bad_since = None
+        if self.phase is Phase.CONTROL:
+            if self._lost_services():
+                # a restarted service must not resume control by itself: the operator re-enters CONTROL
+                self._leave_control(f"left CONTROL: {problem}")
+            elif problem and self._bad_since is not None and now - self._bad_since >= s.control_timeout_s:
+                self._leave_control(f"left CONTROL: {problem} for {now - self._bad_since:.1f} s")
+        if self.phase in _AIRBORNE_PHASES:
+            if self._bad_since is not None and now - self._bad_since >= s.stale_land_s:
+                self._auto_land(now, f"{problem} for {s.stale_land_s:g} s")
+            elif self._hand_lost_since is not None and now - self._hand_lost_since >= s.lost_land_s:
+                self._auto_land(now, f"hand lost for {s.lost_land_s:g} s")
+        self._update_demand(now, problem)
+
+    def _update_demand(self, now: float, problem: str) -> None:
+        if self.phase is not Phase.CONTROL:
+            self._demand = _ZERO
+            return
+        hand = self._hand
+        why = ""
+        if problem:
+            why = problem
+        elif not self._telemetry_ok(now):
+            why = "vehicle state unknown"
+        elif not self._airborne():
+            why = "not airborne"
+        elif hand is None or not hand.detected:
+            why = "hand lost"
+        elif hand.pose is None or not hand.pose.valid:
+            why = f"pose invalid{': ' + hand.pose.reason if hand.pose is not None and hand.pose.reason else ''}"
+        elif not self._gesture_flies(now):
+            g = self._gesture
+            label = g.label.value if g is not None and g.hand_detected else "no hand"
+            low = g is not None and g.label is self.grammar.control.fly
+            why = f"gesture {label}{' (low confidence)' if low else ''}"
+        if why:
+            self._demand = _ZERO
+            self._control_note = f"hover: {why}"
+            return
+        assert hand is not None and hand.pose is not None
+        self._demand = self.mapper.update(hand.pose, self._hand_t, self.speed)
+        self._control_note = "flying" if not self._demand.is_zero() else "flying (neutral)"
+
+    def _follow_telemetry(self, now: float) -> None:
+        if not self._telemetry_ok(now):
+            return
+        tele = self._tele
+        assert tele is not None
+        if tele.airborne:
+            self._ground_since = None
+        elif self._ground_since is None:
+            self._ground_since = now
+        phase = self.phase
+        if phase is Phase.LANDING:
+            if not tele.armed:
+                self._set_phase(Phase.DISARMED, "landed and disarmed")
+            elif not tele.airborne and now - (self._ground_since or now) >= self.safety.landed_settle_s:
+                self._set_phase(Phase.ARMED, "landed")
+        elif tele.airborne:
+            if phase not in _AIRBORNE_PHASES:
+                self._set_phase(Phase.FLYING, "airborne")
+        elif tele.armed:
+            if phase is Phase.TAKING_OFF:
+                if now - self._takeoff_since > self.safety.takeoff_timeout_s:
+                    self._set_phase(Phase.ARMED, f"take-off not airborne after {self.safety.takeoff_timeout_s:g} s")
+            elif phase is not Phase.ARMED:
+                self._set_phase(Phase.ARMED, "on the ground, armed")
+        elif phase is not Phase.DISARMED:
+            self._set_phase(Phase.DISARMED, "disarmed")
+
+    def _set_phase(self, phase: Phase, why: str) -> None:
+        if phase is self.phase:
+            return
+        log.info("%s -> %s: %s", self.phase.name, phase.name, why)
+        if self.phase is Phase.CONTROL:
+            self._demand = _ZERO
+        self.phase = phase
+        self._note = why
+
+    def _leave_control(self, why: str) -> None:
+        self._demand = _ZERO
+        self._set_phase(Phase.FLYING, why)
+
+    def _token(self, label: GestureLabel, now: float) -> None:
+        """A gesture was held long enough: extend the sequence and fire a matching rule."""
+        if now < self._cooldown_until:
+            return
+        if self.phase is Phase.CONTROL:
+            if label not in self.grammar.control.exit:
+                return
+            self._leave_control(f"left CONTROL: {label.value}")
+            self._history.clear()
+        if self._history and now - self._history[-1][1] > self.grammar.timing.window_s:
+            self._history.clear()
+        self._history.append((label, now))
+        del self._history[: -self.grammar.longest]
+        labels = tuple(g for g, _ in self._history)
+        candidates = sorted(self.grammar.rules_for(self.phase), key=lambda r: -len(r.sequence))
+        for rule in candidates:
+            n = len(rule.sequence)
+            if labels[-n:] == rule.sequence:
+                self._history.clear()
+                self._cooldown_until = now + self.grammar.timing.cooldown_s
+                self._fire(rule, now)
+                return
+
+    def _fire(self, rule: Rule, now: float) -> None:
+        why = rule.describe()
+        action = rule.action
+        self.last_action, self.last_action_why = action.value, why
+        if action in (RuleAction.ARM, RuleAction.TAKEOFF):
+            refusal = self._link_refusal(now) or self._perception_problem(now)
+            if refusal:
+                self._refuse(action.value, refusal)
+                return
+        elif action in (RuleAction.DISARM, RuleAction.LAND, RuleAction.HOVER):
+            refusal = self._link_refusal(now)
+            if refusal and action is RuleAction.DISARM:
+                self._refuse(action.value, refusal)
+                return
+        if action is RuleAction.SPEED:
+            assert rule.value is not None
+            self.speed = rule.value
+            self._note = f"speed {self.speed} ({why})"
+            log.info("speed coefficient %d (%s)", self.speed, why)
+            return
+        if action is RuleAction.CONTROL:
+            if not self._airborne():
+                self._refuse("control", "not airborne")
+                return
+            self.mapper.reset()
+            self._demand = _ZERO
+            self._set_phase(Phase.CONTROL, f"CONTROL ({why})")
+            self._control_note = "CONTROL: show five to fly"
+            return
+        height = (rule.height or self.takeoff_height) if action is RuleAction.TAKEOFF else 0.0
+        self._issue(_DISCRETE[action], why, now, height)
+        if action is RuleAction.TAKEOFF:
+            self._takeoff_since = now
+            self._set_phase(Phase.TAKING_OFF, f"take-off to {height:g} m ({why})")
+        elif action is RuleAction.LAND:
+            self._landing_since = now
+            self._set_phase(Phase.LANDING, f"landing ({why})")
+
+    def _refuse(self, what: str, why: str) -> None:
+        self._note = f"{what} refused: {why}"
+        self.last_action_why = f"refused: {why}"
+        log.warning("%s refused: %s", what, why)
+
+    def _issue(self, action: Action, why: str, now: float, height: float = 0.0) -> None:
+        cid = self._next_id
+        self._next_id += 1
+        self._pending = _Pending(action, cid, now, why, height)
+        self._issued[cid] = action
+        while len(self._issued) > 32:
+            del self._issued[next(iter(self._issued))]
+        self.last_action, self.last_action_why = action.value, why
+        log.info("%s (id %d): %s", action.value, cid, why)
+
+    def _auto_land(self, now: float, why: str) -> None:
+        self._issue(Action.LAND, why, now)
+        self._landing_since = now
+        self._set_phase(Phase.LANDING, f"landing: {why}")
+
+    def _on_outcome(self, action: Action, command_id: int, ok: bool, message: str, now: float) -> None:
+        if self._pending is not None and self._pending.command_id == command_id:
+            self._pending = None
+        text = f"{action.value} {'ok' if ok else 'refused'}{': ' + message if message else ''}"
+        self._note = text
+        (log.info if ok else log.warning)("outcome of %s (id %d): %s", action.value, command_id, text)
+        if ok:
+            return
+        if action is Action.TAKEOFF and self.phase is Phase.TAKING_OFF:
+            self._set_phase(Phase.ARMED, text)
+        elif action is Action.LAND and self.phase is Phase.LANDING and self._airborne():
+            self._set_phase(Phase.FLYING, text)
+        self._note = text

@@ -1,0 +1,5 @@
+import sys
+
+from services.capture.main import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""flightlink: the MAVLink bridge between the bus (Command in, Telemetry out) and an ArduPilot autopilot."""

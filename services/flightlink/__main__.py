@@ -1,0 +1,5 @@
+import sys
+
+from services.flightlink.main import main
+
+sys.exit(main())

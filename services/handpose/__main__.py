@@ -1,0 +1,5 @@
+import sys
+
+from services.handpose.main import main
+
+sys.exit(main())

@@ -1,0 +1,154 @@
+"""The handpose service: `Frame` in, MediaPipe landmarks, metric landmarks and palm pose, `Hand` out."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from common.bus import BusConfig, Publisher
+from common.config import ConfigError, load, option
+from common.keys import Stream
+from common.messages import ColorFormat, Frame, Hand
+from common.service import ServiceContext, StartupError, run_service
+from services.handpose.core import (
+    DEFAULT_PALM_LENGTH_M,
+    OperatorHand,
+    build_hand,
+    metric_landmarks,
+    select_operator,
+)
+from services.handpose.landmarker import Landmarker
+from services.handpose.models import resolve_model_path
+
+
+@dataclass(frozen=True)
+class HandposeConfig:
+    bus: BusConfig = option(factory=BusConfig)
+    hand_model: Path | None = option(None, "hand_landmarker.task to load; empty = the cache of `omnirace models fetch`")
+    num_hands: int = option(1, "hands MediaPipe looks for; more than are in view runs its detector on every frame")
+    operator_hand: OperatorHand = option(OperatorHand.MOST_CONFIDENT, "which detected hand is the operator's")
+    palm_length_m: float = option(DEFAULT_PALM_LENGTH_M, "the operator's wrist-to-middle-knuckle length in metres, "
+                                                         "for the distance estimate without a depth camera")
+    depth_window: int = option(2, "radius in pixels of the depth window whose non-zero median is a landmark's depth")
+    min_detection_confidence: float = option(0.5, "MediaPipe palm detector threshold")
+    min_presence_confidence: float = option(0.5, "MediaPipe hand presence threshold")
+    min_tracking_confidence: float = option(0.5, "MediaPipe tracking threshold (below it the detector runs again)")
+    video_mode: bool = option(True, "track between frames (MediaPipe VIDEO mode); --no-video-mode detects every frame")
+
+    def validate(self) -> None:
+        if not 1 <= self.num_hands <= 4:
+            raise ConfigError(f"--num-hands {self.num_hands} must be between 1 and 4")
+        if not 0.03 <= self.palm_length_m <= 0.2:
+            raise ConfigError(f"--palm-length-m {self.palm_length_m} must be between 0.03 and 0.2 (metres)")
+        if not 0 <= self.depth_window <= 20:
+            raise ConfigError(f"--depth-window {self.depth_window} must be between 0 and 20 pixels")
+        for name in ("min_detection_confidence", "min_presence_confidence", "min_tracking_confidence"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ConfigError(f"--{name.replace('_', '-')} {v} must be between 0 and 1")
+
+
+def decode_color(frame: Frame) -> np.ndarray:
+    """The frame's colour as a writable-or-not uint8 HxWx3 BGR array; ValueError if the JPEG is broken."""
+    if frame.color_format is ColorFormat.BGR8:
+        assert frame.color is not None
+        return frame.color.numpy()
+    img = cv2.imdecode(np.frombuffer(frame.jpeg or b"", np.uint8), cv2.IMREAD_COLOR)
+    if img is None or img.shape[:2] != (frame.height, frame.width):
+        raise ValueError(f"frame {frame.header.seq}: JPEG does not decode to {frame.width}x{frame.height}")
+    return img
+
+
+class HandTracker:
+    """Frame -> Hand with timing; shared by the service and the benchmark."""
+
+    def __init__(self, cfg: HandposeConfig, landmarker: Landmarker):
+        self.cfg = cfg
+        self.landmarker = landmarker
+        self.seq = 0
+
+    def process(self, frame: Frame) -> Hand:
+        bgr = decode_color(frame)
+        ts = int(round(frame.header.capture_time * 1000))
+        dets = self.landmarker.detect(bgr, ts)
+        det = select_operator(dets, self.cfg.operator_hand)
+        metric = None
+        if det is not None:
+            depth = frame.depth.numpy() if frame.depth is not None else None
+            metric = metric_landmarks(det, frame.intrinsics, depth, frame.depth_scale, self.cfg.palm_length_m,
+                                      self.cfg.depth_window)
+        self.seq += 1
+        return build_hand(frame.header, self.seq, frame.width, frame.height, det, metric)
+
+
+class Timings:
+    """Rolling figures for the status: total handler time, MediaPipe's share, ours."""
+
+    def __init__(self, n: int = 300):
+        self._lock = threading.Lock()
+        self.total: deque[float] = deque(maxlen=n)
+        self.mediapipe: deque[float] = deque(maxlen=n)
+        self.frames = 0
+        self.detected = 0
+        self.bad_frames = 0
+
+    def add(self, total: float, mp: float, detected: bool) -> None:
+        with self._lock:
+            self.total.append(total)
+            self.mediapipe.append(mp)
+            self.frames += 1
+            self.detected += int(detected)
+
+    def details(self) -> dict[str, Any]:
+        with self._lock:
+            tot, mp = np.array(self.total), np.array(self.mediapipe)
+            out: dict[str, Any] = {"frames": self.frames, "detected": self.detected, "bad_frames": self.bad_frames}
+        if tot.size:
+            out.update(ms_total_median=round(float(np.median(tot)) * 1000, 2),
+                       ms_mediapipe_median=round(float(np.median(mp)) * 1000, 2),
+                       ms_ours_median=round(float(np.median(tot - mp)) * 1000, 2))
+        return out
+
+
+def setup(ctx: ServiceContext) -> None:
+    cfg: HandposeConfig = ctx.cfg
+    path = resolve_model_path(cfg.hand_model)
+    try:
+        lm = Landmarker(path, video=cfg.video_mode, num_hands=cfg.num_hands,
+                        min_detection_confidence=cfg.min_detection_confidence,
+                        min_presence_confidence=cfg.min_presence_confidence,
+                        min_tracking_confidence=cfg.min_tracking_confidence)
+    except (RuntimeError, ValueError, OSError) as e:
+        raise StartupError(f"cannot load the hand model {path}: {e}") from None
+    ctx.on_stop(lm.close)
+    ctx.log.info("hand model %s, %s mode", path, "VIDEO" if cfg.video_mode else "IMAGE")
+    tracker = HandTracker(cfg, lm)
+    timings = Timings()
+    pub: Publisher = ctx.publisher(Stream.HAND)
+    ctx.status_details(timings.details)
+
+    def on_frame(frame: Frame) -> None:
+        t0 = time.perf_counter()
+        try:
+            hand = tracker.process(frame)
+        except ValueError as e:
+            timings.bad_frames += 1
+            ctx.counters.reject(ctx.log, "frame", str(e))
+            return
+        pub.put(hand)
+        timings.add(time.perf_counter() - t0, lm.last_call_s, hand.detected)
+
+    ctx.subscribe(Stream.FRAME, on_frame)
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = load(HandposeConfig, argv, "omnirace handpose",
+               "Find the operator's hand in each frame (MediaPipe), estimate its 6-DoF palm pose and publish Hand.")
+    return run_service("handpose", cfg, cfg.bus, setup)

@@ -1,0 +1,145 @@
+"""`omnirace sim`: the simulated ArduCopter as its own process, speaking MAVLink on TCP or UDP.
+
+It registers on the bus like any service (so `omnirace status` shows it) but flies without it: the MAVLink
+endpoint and the copter run on one thread of their own.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from common.bus import BusConfig
+from common.config import ConfigError, load, option
+from common.service import ServiceContext, StartupError, run_service
+from services.sim.core import Copter
+from services.sim.link import SimEndpoint, open_transport, parse_endpoint
+
+TRAJECTORY_COLUMNS = ("time", "t", "north", "east", "down", "vn", "ve", "vd", "yaw", "roll", "pitch", "armed",
+                      "mode", "landed_state")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    bus: BusConfig = option(factory=BusConfig)
+    mavlink: str = option("tcp:127.0.0.1:5760", "MAVLink endpoint it serves: tcp:HOST:PORT (listens, one client at "
+                                                "a time), udpin:HOST:PORT (listens) or udpout:HOST:PORT (sends there)")
+    position_estimate_s: float = option(5.0, "seconds after start before the EKF has a position: until then arming "
+                                             "in GUIDED/LOITER is refused with 'Need Position Estimate' (a real SITL "
+                                             "takes about 40 s; tests use 0)")
+    trajectory: Path | None = option(None, "CSV file for the time-stamped trajectory (position, velocity, yaw, "
+                                           "armed, mode), for race metrics")
+    trajectory_hz: float = option(20.0, "rows per second written to --trajectory")
+    sim_rate_hz: float = option(100.0, "physics steps per second (real time)")
+    system_id: int = option(1, "the simulated autopilot's MAVLink system id")
+    gcs_sysid: int = option(255, "MAV_GCS_SYSID: the only system whose RC_CHANNELS_OVERRIDE is obeyed")
+    signing_key: str = option("", "MAVLink 2 signing secret (64 hex digits or a passphrase); when set, unsigned "
+                                  "packets are rejected")
+    home: str = option("-35.363261,149.165230,584", "home latitude,longitude,altitude (m) for GLOBAL_POSITION_INT")
+
+    def validate(self) -> None:
+        try:
+            parse_endpoint(self.mavlink)
+        except ValueError as e:
+            raise ConfigError(f"--mavlink: {e}") from None
+        if not 0 <= self.position_estimate_s <= 600:
+            raise ConfigError(f"--position-estimate-s {self.position_estimate_s} must be between 0 and 600")
+        if not 10 <= self.sim_rate_hz <= 1000:
+            raise ConfigError(f"--sim-rate-hz {self.sim_rate_hz} must be between 10 and 1000")
+        if not 0 < self.trajectory_hz <= self.sim_rate_hz:
+            raise ConfigError(f"--trajectory-hz {self.trajectory_hz} must be > 0 and at most --sim-rate-hz")
+        for name in ("system_id", "gcs_sysid"):
+            if not 1 <= getattr(self, name) <= 255:
+                raise ConfigError(f"--{name.replace('_', '-')} must be between 1 and 255")
+        try:
+            self.home_tuple()
+        except ValueError:
+            raise ConfigError(f"--home {self.home!r} must be LAT,LON,ALT") from None
+
+    def home_tuple(self) -> tuple[float, float, float]:
+        lat, lon, alt = (float(v) for v in self.home.split(","))
+        if not (-90 <= lat <= 90 and -180 <= lon <= 180 and math.isfinite(alt)):
+            raise ValueError(self.home)
+        return lat, lon, alt
+
+
+class TrajectoryLog:
+    """Appends one CSV row per period: wall time, sim time, NED position and velocity, attitude, state."""
+
+    def __init__(self, path: Path, period_s: float):
+        self.file = path.open("w", newline="")
+        self.writer = csv.writer(self.file)
+        self.writer.writerow(TRAJECTORY_COLUMNS)
+        self.period = period_s
+        self.next = 0.0
+        self.rows = 0
+
+    def maybe_write(self, copter: Copter, now: float) -> None:
+        if now < self.next:
+            return
+        self.next = max(self.next + self.period, now)
+        c = copter
+        self.writer.writerow([f"{time.time():.3f}", f"{now - c.start:.3f}", *(f"{v:.3f}" for v in c.pos),
+                              *(f"{v:.3f}" for v in c.vel), f"{c.yaw:.4f}", f"{c.roll:.4f}", f"{c.pitch:.4f}",
+                              int(c.armed), c.mode.value, c.landed_state.value])
+        self.rows += 1
+        if self.rows % 20 == 0:
+            self.file.flush()
+
+    def close(self) -> None:
+        self.file.close()
+
+
+def setup(ctx: ServiceContext) -> None:
+    cfg: SimConfig = ctx.cfg
+    try:
+        transport = open_transport(cfg.mavlink)
+    except OSError as e:
+        raise StartupError(f"cannot serve MAVLink on {cfg.mavlink}: {e}") from None
+    ctx.on_stop(transport.close)
+    copter = Copter(position_estimate_after_s=cfg.position_estimate_s, start=time.monotonic())
+    endpoint = SimEndpoint(copter, transport, system_id=cfg.system_id, gcs_sysid=cfg.gcs_sysid,
+                           signing_key=cfg.signing_key, home=cfg.home_tuple())
+    traj: TrajectoryLog | None = None
+    if cfg.trajectory is not None:
+        try:
+            traj = TrajectoryLog(cfg.trajectory, 1.0 / cfg.trajectory_hz)
+        except OSError as e:
+            raise StartupError(f"cannot write --trajectory {cfg.trajectory}: {e}") from None
+        ctx.on_stop(traj.close)
+    ctx.log.info("serving MAVLink on %s (system id %d)", cfg.mavlink, cfg.system_id)
+
+    def details() -> dict[str, Any]:
+        c = copter
+        return {"mavlink": cfg.mavlink, "client": transport.connected, "mode": c.mode.value, "armed": c.armed,
+                "landed_state": c.landed_state.value, "position_ned": [round(v, 3) for v in c.pos],
+                "has_position": c.has_position, "mavlink_stats": vars(endpoint.stats)}
+
+    ctx.status_details(details)
+    period = 1.0 / cfg.sim_rate_hz
+
+    def loop() -> None:
+        next_t = time.monotonic()
+        while not ctx.stop.is_set():
+            endpoint.feed(transport.poll(next_t - time.monotonic()))
+            now = time.monotonic()
+            if now >= next_t:
+                endpoint.tick(now)
+                if traj is not None:
+                    traj.maybe_write(copter, now)
+                next_t += period
+                if next_t < now - period:  # fell behind (suspended): do not replay the lost steps
+                    next_t = now + period
+
+    ctx.thread(loop, "sim")
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = load(SimConfig, argv, "omnirace sim",
+               "A simulated ArduCopter 4.7 (point-mass quadrotor, ArduCopter's modes, ACKs and timeouts) serving "
+               "MAVLink 2 like SITL's serial0. Point flightlink at it with --link.")
+    return run_service("sim", cfg, cfg.bus, setup)

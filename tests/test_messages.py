@@ -1,0 +1,160 @@
+"""Message structs: round trips, validation, versioning, schemas."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import pytest
+
+from common.cli import render_schemas
+from common.keys import STREAMS, Keys, Stream, payload_for_key
+from common.messages import (
+    MESSAGE_TYPES,
+    SCHEMA_VERSION,
+    Array,
+    Command,
+    CommandSource,
+    Frame,
+    Gesture,
+    Hand,
+    MessageError,
+    SchemaVersionError,
+    Setpoint,
+    decode,
+    encode,
+    to_builtins,
+)
+from tests.samples import samples
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("msg", samples(), ids=lambda m: type(m).__name__)
+def test_every_message_round_trips(msg):
+    data = encode(msg)
+    back = decode(data, type(msg))
+    assert back == msg
+    assert encode(back) == data
+
+
+def test_every_type_has_a_sample():
+    assert {type(m) for m in samples()} == set(MESSAGE_TYPES)
+
+
+def test_payload_is_a_plain_msgpack_map_readable_without_our_structs():
+    hand = next(m for m in samples() if isinstance(m, Hand) and m.detected)
+    plain = msgspec.msgpack.decode(encode(hand))
+    assert plain["header"]["version"] == SCHEMA_VERSION
+    assert plain["handedness"] == "right"
+    px = np.frombuffer(plain["landmarks_px"]["data"], dtype=plain["landmarks_px"]["dtype"]).reshape(plain["landmarks_px"]["shape"])
+    assert np.array_equal(px, hand.landmarks_px.numpy())
+
+
+def test_arrays_are_raw_little_endian_bytes():
+    a = Array.of(np.array([[1.5, -2.0]], dtype=">f4"))  # big-endian input is converted
+    assert a.dtype == "<f4" and a.shape == [1, 2]
+    assert a.data == np.array([[1.5, -2.0]], dtype="<f4").tobytes()
+    assert Array.of(np.zeros((2, 2), np.uint16)).dtype == "<u2"
+
+
+def _mutate(msg, **fields):
+    plain = msgspec.msgpack.decode(encode(msg))
+    for k, v in fields.items():
+        cur = plain
+        *path, last = k.split("__")
+        for p in path:
+            cur = cur[p]
+        cur[last] = v
+    return msgspec.msgpack.encode(plain)
+
+
+def test_unknown_schema_version_is_a_typed_error():
+    g = next(m for m in samples() if isinstance(m, Gesture))
+    with pytest.raises(SchemaVersionError, match="schema version 99"):
+        decode(_mutate(g, header__version=99), Gesture)
+    with pytest.raises(SchemaVersionError):
+        decode(msgspec.msgpack.encode({"label": "five", "confidence": 1.0}), Gesture)
+
+
+@pytest.mark.parametrize(
+    "cls, fields, match",
+    [
+        (Gesture, {"label": "six"}, "label"),
+        (Gesture, {"confidence": "high"}, "confidence"),
+        (Gesture, {"confidence": 1.5}, r"outside \[0, 1\]"),
+        (Hand, {"landmarks_px__shape": [20, 2]}, "bytes"),
+        (Hand, {"landmarks_px__dtype": "<i8"}, "dtype"),
+        (Hand, {"score": math.nan}, "score"),
+        (Command, {"setpoint__forward": math.inf}, "finite"),
+        (Command, {"source": "somebody"}, "source"),
+        (Frame, {"width": 65}, "color"),
+    ],
+)
+def test_invalid_payloads_are_rejected_with_a_reason(cls, fields, match):
+    msg = next(m for m in samples() if isinstance(m, cls))
+    with pytest.raises(MessageError, match=match):
+        decode(_mutate(msg, **fields), cls)
+
+
+@pytest.mark.parametrize("junk", [b"", b"\xc1", b"\x93\x01\x02\x03", b"hello", bytes(range(256))])
+def test_garbage_is_a_message_error(junk):
+    for cls in MESSAGE_TYPES:
+        with pytest.raises(MessageError):
+            decode(junk, cls)
+
+
+def test_a_payload_of_another_type_is_rejected():
+    hand = next(m for m in samples() if isinstance(m, Hand) and m.detected)
+    with pytest.raises(MessageError):
+        decode(encode(hand), Command)
+
+
+def test_derived_header_keeps_capture_time_and_adds_the_stage():
+    h = samples()[0].header
+    d = h.stamped("gesture", seq=42, now=h.capture_time + 0.5)
+    assert d.capture_time == h.capture_time and d.seq == 42
+    assert d.stamps == {**h.stamps, "gesture": h.capture_time + 0.5}
+    assert "gesture" not in h.stamps  # the original is untouched
+
+
+def test_setpoint_rejects_nan_at_construction():
+    with pytest.raises(ValueError):
+        Setpoint(forward=math.nan)
+    cmd = Command(source=CommandSource.CONSOLE)
+    assert cmd.setpoint.is_zero()
+
+
+def test_json_view_summarises_big_arrays():
+    frame = samples()[0]
+    view = to_builtins(frame)
+    assert view["color"] == {"shape": [48, 64, 3], "dtype": "|u1", "bytes": 48 * 64 * 3}
+    hand = to_builtins(samples()[2])
+    assert len(hand["landmarks_px"]) == 21 and len(hand["landmarks_px"][0]) == 2
+
+
+def test_keys_and_qos_follow_the_architecture():
+    keys = Keys("drone7")
+    assert keys.stream(Stream.HAND) == "omnirace/drone7/hand"
+    assert keys.alive("arbiter") == "omnirace/drone7/alive/arbiter"
+    assert keys.status("flightlink") == "omnirace/drone7/status/flightlink"
+    for s in (Stream.FRAME, Stream.HAND, Stream.GESTURE, Stream.TELEMETRY):
+        assert STREAMS[s].qos.latest_only and STREAMS[s].qos.congestion == "drop"
+    cmd = STREAMS[Stream.COMMAND].qos
+    assert cmd.reliable and cmd.congestion == "block" and not cmd.latest_only
+    assert payload_for_key("omnirace/x/command") is Command
+    assert payload_for_key("omnirace/x/nothing") is None
+    with pytest.raises(ValueError):
+        Keys("bad/vehicle")
+    with pytest.raises(ValueError):
+        Keys("*")
+
+
+def test_schemas_directory_is_up_to_date():
+    files = render_schemas()
+    on_disk = {p.name: p.read_text() for p in (REPO / "schemas").iterdir()}
+    stale = [n for n in files if on_disk.get(n) != files[n]]
+    assert not stale, f"schemas/ is out of date for {stale}: run `omnirace schemas --write`"
+    assert set(on_disk) == set(files), f"files in schemas/ not generated from the structs: {set(on_disk) - set(files)}"
