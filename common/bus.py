@@ -27,8 +27,11 @@ from common.messages import Message, MessageError, decode, encode
 
 log = logging.getLogger("omnirace.bus")
 
-# Slots of the embedded peer mesh. Tools (spy, status, command, tests) take no slot: they connect to these.
+# Slots of the embedded peer mesh: one fixed loopback port per service, then a few for short-lived tools (spy,
+# record, replay, command, tests), which take the first free one so that two tools find each other too.
 NODE_SLOTS = ("capture", "handpose", "gesture", "arbiter", "flightlink", "sim", "pilot", "recorder")
+TOOL_SLOTS = 6
+MESH_SIZE = len(NODE_SLOTS) + TOOL_SLOTS
 DEFAULT_PORT_BASE = 7450
 ENCODING = "application/msgpack"
 
@@ -58,8 +61,8 @@ class BusConfig:
         for ep in (*self.connect, *self.listen):
             if "/" not in ep:
                 raise ConfigError(f"--connect/--listen endpoint {ep!r} must look like tcp/HOST:PORT")
-        if not 1024 <= self.port_base <= 65535 - len(NODE_SLOTS):
-            raise ConfigError(f"--port-base {self.port_base} must be between 1024 and {65535 - len(NODE_SLOTS)}")
+        if not 1024 <= self.port_base <= 65535 - MESH_SIZE:
+            raise ConfigError(f"--port-base {self.port_base} must be between 1024 and {65535 - MESH_SIZE}")
         if self.zenoh_config is not None and not self.zenoh_config.is_file():
             raise ConfigError(f"--zenoh-config {self.zenoh_config}: no such file")
         if not 0.5 <= self.lease_s <= 60:
@@ -74,7 +77,19 @@ class BusConfig:
         return not self.connect and self.zenoh_config is None
 
     def mesh_endpoints(self) -> list[str]:
-        return [f"tcp/127.0.0.1:{self.port_base + i}" for i in range(len(NODE_SLOTS))]
+        return [f"tcp/127.0.0.1:{self.port_base + i}" for i in range(MESH_SIZE)]
+
+
+def _free_tool_endpoint(cfg: BusConfig) -> str:
+    for i in range(len(NODE_SLOTS), MESH_SIZE):
+        port = cfg.port_base + i
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        return f"tcp/127.0.0.1:{port}"
+    return "tcp/127.0.0.1:0"  # every tool slot taken: this tool still reaches the services
 
 
 def zenoh_config(cfg: BusConfig, node: str | None) -> zenoh.Config:
@@ -97,8 +112,8 @@ def zenoh_config(cfg: BusConfig, node: str | None) -> zenoh.Config:
     elif cfg.zenoh_config is None:
         put("mode", "peer")
         mesh = cfg.mesh_endpoints()
-        mine = mesh[NODE_SLOTS.index(node)] if node in NODE_SLOTS else None
-        put("listen/endpoints", [mine or "tcp/127.0.0.1:0", *cfg.listen])
+        mine = mesh[NODE_SLOTS.index(node)] if node in NODE_SLOTS else _free_tool_endpoint(cfg)
+        put("listen/endpoints", [mine, *cfg.listen])
         put("connect/endpoints", [ep for ep in mesh if ep != mine])
         put("connect/exit_on_failure", {"router": False, "peer": False, "client": False})
     elif cfg.listen:
@@ -106,7 +121,7 @@ def zenoh_config(cfg: BusConfig, node: str | None) -> zenoh.Config:
     return conf
 
 
-def find_free_port_base(span: int = len(NODE_SLOTS)) -> int:
+def find_free_port_base(span: int = MESH_SIZE) -> int:
     """A run of `span` free loopback TCP ports, so a private mesh (tests, benchmarks) never joins another one."""
     for _ in range(200):
         with socket.socket() as s:
@@ -203,6 +218,19 @@ class Counters:
             logger.error("error in %s (%d so far): %s", where, self.errors, exc, exc_info=exc)
 
 
+def declare_raw_publisher(session: zenoh.Session, key: str, msg_type: type[Message] | None, qos: QoS | None) -> Any:
+    """A zenoh publisher of raw bytes with a stream's QoS and encoding (replay, fuzzing); plain without them."""
+    if msg_type is None or qos is None:
+        return session.declare_publisher(key)
+    return session.declare_publisher(
+        key,
+        encoding=encoding_for(msg_type),
+        congestion_control=_ZENOH_CONGESTION[qos.congestion],
+        priority=_ZENOH_PRIORITY[qos.priority],
+        express=qos.express,
+    )
+
+
 class Publisher:
     """Typed publisher of one stream with its QoS and encoding."""
 
@@ -210,13 +238,7 @@ class Publisher:
         self.key = key
         self.msg_type = msg_type
         self._counters = counters
-        self._pub = session.declare_publisher(
-            key,
-            encoding=encoding_for(msg_type),
-            congestion_control=_ZENOH_CONGESTION[qos.congestion],
-            priority=_ZENOH_PRIORITY[qos.priority],
-            express=qos.express,
-        )
+        self._pub = declare_raw_publisher(session, key, msg_type, qos)
 
     def wait_matched(self, timeout: float) -> bool:
         """Block until a subscriber of this key is known (True) or `timeout` passes (False)."""

@@ -45,6 +45,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "command": ("services.flightlink.console:main", "send an operator command (arm, takeoff, land, ...) and wait for its outcome"),
     "models": ("services.handpose.models:main", "fetch or locate the MediaPipe hand model (models fetch)"),
     "hand": ("services.handpose.tools:main", "detect hands in photos (hand detect IMAGE...)"),
+    "record": ("common.record:cmd_record", "record every message of a key expression into an MCAP file"),
+    "replay": ("common.record:cmd_replay", "publish a recording again at the recorded rate"),
 }
 BENCHES: dict[str, tuple[str, str]] = {
     "bus": ("common.bench:main", "one-way latency and rate between two processes, with a plain socket baseline"),
@@ -356,7 +358,7 @@ def _usage() -> str:
            "bench": "benchmarks that print figures: " + ", ".join(BENCHES)}
     for word, text in own.items():
         lines.append(f"  {word:<11} {text}")
-    for word in ("command", "models", "hand"):
+    for word in ("command", "record", "replay", "models", "hand"):
         lines.append(f"  {word:<11} {COMMANDS[word][1]}")
     return "\n".join(lines) + "\n"
 

@@ -1,0 +1,205 @@
+"""`omnirace record` and `omnirace replay`: every message with its time, in an MCAP file.
+
+Each key becomes an MCAP channel (topic = the key, message encoding `msgpack`, schema = the JSON Schema generated
+from the struct, so Foxglove and the `mcap` CLI can list and inspect it). The payload bytes are kept exactly as
+they crossed the bus, malformed ones included; log time is the receive time, publish time the message's own
+capture time when it has one. Replay publishes the same bytes on the same keys (optionally of another vehicle)
+with each key's QoS, at the recorded rate or scaled by --speed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import queue
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zenoh
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from common.bus import BusConfig, declare_raw_publisher, schema_of, tool_session
+from common.config import ConfigError, add_arguments, from_namespace
+from common.keys import STREAMS, Keys, Stream, payload_for_key
+from common.messages import BY_SCHEMA, Message, MessageError, decode, json_schema
+
+log = logging.getLogger("omnirace.record")
+MESSAGE_ENCODING = "msgpack"
+
+
+@dataclass(frozen=True)
+class Recorded:
+    key: str
+    schema: str | None
+    payload: bytes
+    log_time_ns: int
+
+
+class Recorder:
+    """Writes samples to an MCAP file; one channel per key, registered on first sight."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self._f = path.open("wb")
+        self._w = Writer(self._f, compression=CompressionType.LZ4)
+        self._w.start(profile="", library="omnirace")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self.count = 0
+
+    def _channel(self, key: str, schema: str | None) -> int:
+        if key in self._channels:
+            return self._channels[key]
+        msg_type = BY_SCHEMA.get(schema or "") or payload_for_key(key)
+        schema_id = 0
+        if msg_type is not None:
+            if msg_type.SCHEMA not in self._schemas:
+                self._schemas[msg_type.SCHEMA] = self._w.register_schema(
+                    name=msg_type.SCHEMA, encoding="jsonschema", data=json.dumps(json_schema(msg_type)).encode())
+            schema_id = self._schemas[msg_type.SCHEMA]
+        self._channels[key] = self._w.register_channel(topic=key, message_encoding=MESSAGE_ENCODING, schema_id=schema_id)
+        return self._channels[key]
+
+    def write(self, rec: Recorded) -> None:
+        publish_ns = rec.log_time_ns
+        msg_type = BY_SCHEMA.get(rec.schema or "") or payload_for_key(rec.key)
+        if msg_type is not None:
+            try:
+                publish_ns = int(decode(rec.payload, msg_type).header.capture_time * 1e9) or rec.log_time_ns
+            except MessageError:
+                pass  # kept as it came: a recording is evidence, bad payloads included
+        self._w.add_message(self._channel(rec.key, rec.schema), log_time=rec.log_time_ns, data=rec.payload,
+                            publish_time=publish_ns, sequence=self.count)
+        self.count += 1
+
+    def close(self) -> None:
+        self._w.finish()
+        self._f.close()
+
+
+def read(path: Path) -> Iterator[Recorded]:
+    """Every recorded sample in log-time order."""
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        for schema, channel, message in reader.iter_messages(log_time_order=True):
+            yield Recorded(channel.topic, schema.name if schema else None, bytes(message.data), message.log_time)
+
+
+def read_messages(path: Path, stream: Stream | None = None) -> Iterator[tuple[float, str, Message]]:
+    """(receive time in s, key, decoded message) of the valid samples, optionally of one stream only."""
+    for rec in read(path):
+        msg_type = BY_SCHEMA.get(rec.schema or "") or payload_for_key(rec.key)
+        if msg_type is None or (stream is not None and msg_type is not STREAMS[stream].payload):
+            continue
+        try:
+            yield rec.log_time_ns / 1e9, rec.key, decode(rec.payload, msg_type)
+        except MessageError:
+            continue
+
+
+def retarget(key: str, keys: Keys) -> str:
+    """The same key for another vehicle: omnirace/<any>/rest -> omnirace/<vehicle>/rest."""
+    parts = key.split("/")
+    if len(parts) >= 3 and parts[0] == "omnirace":
+        return "/".join([parts[0], keys.vehicle, *parts[2:]])
+    return key
+
+
+def _bus(prog: str, description: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=description)
+    add_arguments(p, BusConfig)
+    return p
+
+
+def cmd_record(argv: list[str]) -> int:
+    p = _bus("omnirace record", "Record every message matching KEYEXPR, with its time, into an MCAP file.")
+    p.add_argument("keyexpr", nargs="?", default="**", help="relative to the vehicle unless it starts with omnirace/ "
+                   "(default: ** = everything of the vehicle)")
+    p.add_argument("--out", type=Path, required=True, help="the .mcap file to write")
+    p.add_argument("--duration", type=float, default=0.0, help="stop after S seconds (default: until Ctrl-C)")
+    p.add_argument("--count", type=int, default=0, help="stop after N messages")
+    ns = p.parse_args(argv)
+    try:
+        cfg = from_namespace(BusConfig, ns)
+    except ConfigError as e:
+        p.exit(2, f"omnirace record: bad config: {e}\n")
+    key = ns.keyexpr if ns.keyexpr.startswith("omnirace/") else f"{cfg.keys.prefix}/{ns.keyexpr}"
+    ns.out.parent.mkdir(parents=True, exist_ok=True)
+    q: queue.Queue[Recorded] = queue.Queue()  # unbounded on purpose: a recorder keeps everything
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        q.put(Recorded(str(sample.key_expr), schema_of(sample.encoding), sample.payload.to_bytes(), time.time_ns()))
+
+    rec = Recorder(ns.out)
+    deadline = time.monotonic() + ns.duration if ns.duration > 0 else None
+    stop = threading.Event()
+    try:
+        with tool_session(cfg, wait=0.5) as session:
+            session.declare_subscriber(key, on_sample)
+            sys.stderr.write(f"recording {key} to {ns.out} (Ctrl-C stops)\n")
+            while not stop.is_set():
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
+                if ns.count and rec.count >= ns.count:
+                    break
+                try:
+                    rec.write(q.get(timeout=0.1))
+                except queue.Empty:
+                    continue
+    except KeyboardInterrupt:
+        pass
+    finally:
+        while not q.empty() and not (ns.count and rec.count >= ns.count):
+            rec.write(q.get_nowait())
+        rec.close()
+    sys.stderr.write(f"recorded {rec.count} messages to {ns.out}\n")
+    return 0
+
+
+def cmd_replay(argv: list[str]) -> int:
+    p = _bus("omnirace replay", "Publish a recording again, on the same keys, at the recorded rate.")
+    p.add_argument("file", type=Path, help="an .mcap file written by omnirace record")
+    p.add_argument("--speed", type=float, default=1.0, help="time scale (2 = twice as fast; 0 = as fast as possible)")
+    p.add_argument("--keep-vehicle", action="store_true", help="publish on the recorded vehicle's keys instead of --vehicle's")
+    ns = p.parse_args(argv)
+    try:
+        cfg = from_namespace(BusConfig, ns)
+    except ConfigError as e:
+        p.exit(2, f"omnirace replay: bad config: {e}\n")
+    if not ns.file.is_file():
+        p.exit(2, f"omnirace replay: {ns.file}: no such file\n")
+    pubs: dict[str, Any] = {}
+    n = 0
+    try:
+        with tool_session(cfg) as session:
+            t0_rec = t0_wall = None
+            for rec in read(ns.file):
+                key = rec.key if ns.keep_vehicle else retarget(rec.key, cfg.keys)
+                if key not in pubs:
+                    pubs[key] = _publisher(session, key, rec.schema)
+                if t0_rec is None:
+                    t0_rec, t0_wall = rec.log_time_ns, time.monotonic()
+                if ns.speed > 0:
+                    due = t0_wall + (rec.log_time_ns - t0_rec) / 1e9 / ns.speed
+                    delay = due - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+                pubs[key].put(rec.payload)
+                n += 1
+    except KeyboardInterrupt:
+        pass
+    sys.stderr.write(f"replayed {n} messages from {ns.file}\n")
+    return 0
+
+
+def _publisher(session: zenoh.Session, key: str, schema: str | None) -> Any:
+    msg_type = BY_SCHEMA.get(schema or "") or payload_for_key(key)
+    spec = next((s for s in STREAMS.values() if s.payload is msg_type), None)
+    return declare_raw_publisher(session, key, msg_type, spec.qos if spec else None)
