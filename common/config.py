@@ -41,13 +41,13 @@ def flag_name(field_name: str) -> str:
     return "--" + field_name.replace("_", "-")
 
 
-def _leaf_fields(cls: type) -> list[tuple[dataclasses.Field, Any]]:
+def leaf_fields(cls: type) -> list[tuple[dataclasses.Field, Any]]:
     hints = typing.get_type_hints(cls)
     out = []
     for f in dataclasses.fields(cls):
         t = hints[f.name]
         if dataclasses.is_dataclass(t):
-            out.extend(_leaf_fields(t))
+            out.extend(leaf_fields(t))
         else:
             out.append((f, t))
     return out
@@ -106,7 +106,7 @@ def _default_text(f: dataclasses.Field) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser, cls: type) -> None:
     """One flag per leaf field; the help names the environment variable and the default."""
-    for f, t in _leaf_fields(cls):
+    for f, t in leaf_fields(cls):
         help_text = f"{f.metadata.get('help', '')} [env {env_name(f.name)}; default {_default_text(f)}]"
         inner, _ = _unwrap_optional(t)
         if inner is bool:
@@ -177,7 +177,7 @@ def load(cls: type[C], argv: list[str] | None, prog: str, description: str) -> C
 def describe(cfg: Any) -> str:
     """One line with every setting, for the log at start; secrets are masked."""
     parts = []
-    for f, _t in _leaf_fields(type(cfg)):
+    for f, _t in leaf_fields(type(cfg)):
         v = _find(cfg, f.name)
         if "secret" in f.name or f.name.endswith("_key"):
             v = "***" if v else v

@@ -1,0 +1,93 @@
+# OmniRace, full deployment: a Zenoh router, the five services and the simulated ArduCopter.
+#   docker compose up                          # simulated ArduCopter (the default profile, see .env)
+#   COMPOSE_PROFILES=sitl,camera docker compose up    # an ArduPilot SITL container instead of the simulator
+#   COMPOSE_PROFILES=sim,realsense docker compose up  # capture from a RealSense camera (USB passthrough)
+# Every service is configured by OMNIRACE_* variables (see `omnirace <service> --help`); deploy/DEPLOYMENT.md
+# explains what runs where and how to point flightlink at a real flight controller.
+name: omnirace
+
+x-core: &core
+  image: omnirace/core:0.1.0
+  build: { context: ., dockerfile: deploy/Dockerfile, target: core }
+  restart: unless-stopped
+  init: true
+  depends_on: [router]
+
+x-vision: &vision
+  image: omnirace/vision:0.1.0
+  build: { context: ., dockerfile: deploy/Dockerfile, target: vision }
+  restart: unless-stopped
+  init: true
+  depends_on: [router]
+  # frames go through Zenoh shared memory between capture and handpose
+  ipc: host
+
+x-env: &env
+  OMNIRACE_CONNECT: tcp/router:7447
+  OMNIRACE_VEHICLE: ${OMNIRACE_VEHICLE:-drone1}
+  OMNIRACE_LOG_LEVEL: ${OMNIRACE_LOG_LEVEL:-INFO}
+
+services:
+  router:
+    image: eclipse/zenoh:1.10.2
+    init: true
+    restart: unless-stopped
+    command: ["-c", "/etc/zenoh/router.json5"]
+    volumes: ["./deploy/zenoh/router.json5:/etc/zenoh/router.json5:ro"]
+    ports: ["7447:7447", "8000:8000"]
+
+  capture:
+    <<: *vision
+    command: ["capture"]
+    environment:
+      <<: *env
+      OMNIRACE_SOURCE: ${OMNIRACE_SOURCE:-auto}
+    # a webcam: add `devices: ["/dev/video0:/dev/video0"]`; with no camera it falls back to the synthetic source
+    profiles: ["camera"]
+
+  handpose:
+    <<: *vision
+    command: ["handpose"]
+    environment: *env
+
+  gesture:
+    <<: *core
+    command: ["gesture"]
+    environment: *env
+
+  arbiter:
+    <<: *core
+    command: ["arbiter"]
+    environment: *env
+
+  flightlink:
+    <<: *core
+    command: ["flightlink"]
+    environment:
+      <<: *env
+      # tcp:sim:5760 (simulator), tcp:sitl:5760 (SITL profile), /dev/ttyACM0,921600 (a flight controller)
+      OMNIRACE_LINK: ${OMNIRACE_LINK:-tcp:sim:5760}
+      OMNIRACE_SIGNING_KEY: ${OMNIRACE_SIGNING_KEY:-}
+    ports: ["14550:14550/udp"]
+
+  sim:
+    <<: *core
+    command: ["sim", "--mavlink", "tcp:0.0.0.0:5760"]
+    environment: *env
+    profiles: ["sim"]
+
+  # ArduPilot's own SITL in a container; set OMNIRACE_LINK=tcp:sitl:5760 for flightlink.
+  sitl:
+    image: ${SITL_IMAGE:-radarku/ardupilot-sitl}
+    restart: unless-stopped
+    profiles: ["sitl"]
+    ports: ["5760:5760"]
+
+  # capture from a RealSense D435 attached to this host (USB passthrough), instead of the `camera` profile
+  capture-realsense:
+    <<: *vision
+    command: ["capture", "--source", "realsense"]
+    environment: *env
+    privileged: true
+    devices: ["/dev/bus/usb:/dev/bus/usb"]
+    profiles: ["realsense"]
