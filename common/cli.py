@@ -45,6 +45,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "command": ("services.flightlink.console:main", "send an operator command (arm, takeoff, land, ...) and wait for its outcome"),
     "models": ("services.handpose.models:main", "fetch or locate the MediaPipe hand model (models fetch)"),
     "hand": ("services.handpose.tools:main", "detect hands in photos (hand detect IMAGE...)"),
+    "pilot": ("services.pilot.main:main", "run the virtual pilot: a simulated operator's hand flying the race"),
+    "demo": ("services.pilot.demo:main", "fly the demo race on the embedded pipeline and write report/"),
+    "race": ("services.pilot.race:main", "race metrics and trajectory plots from a trajectory (race eval)"),
+    "router": ("common.router:main", "a Zenoh router for machines without zenohd (tests, small set-ups)"),
     "record": ("common.record:cmd_record", "record every message of a key expression into an MCAP file"),
     "replay": ("common.record:cmd_replay", "publish a recording again at the recorded rate"),
 }
@@ -358,7 +362,7 @@ def _usage() -> str:
            "bench": "benchmarks that print figures: " + ", ".join(BENCHES)}
     for word, text in own.items():
         lines.append(f"  {word:<11} {text}")
-    for word in ("command", "record", "replay", "models", "hand"):
+    for word in ("demo", "pilot", "race", "command", "record", "replay", "router", "models", "hand"):
         lines.append(f"  {word:<11} {COMMANDS[word][1]}")
     return "\n".join(lines) + "\n"
 

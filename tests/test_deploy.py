@@ -90,28 +90,27 @@ def test_zenoh_configs_load(name):
     assert mode == ("router" if name.startswith("router") else "client")
 
 
-def test_services_run_as_clients_of_a_router(tmp_path):
-    """The deployment's topology with a real router core: a Python session in router mode, clients connecting."""
+def test_services_run_as_clients_of_a_router():
+    """The deployment's topology with a real router core (`omnirace router`, same json5 as zenohd) and clients."""
     from common.bus import BusConfig, find_free_port_base, open_session
     from tests.support import ServiceProcess, service_env
 
     port = find_free_port_base(1)
-    conf = zenoh.Config.from_file(str(REPO / "deploy" / "zenoh" / "router.json5"))
-    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    conf.insert_json5("plugins", "{}")  # the REST plugin lives in zenohd only
-    with zenoh.open(conf):
-        env = service_env(find_free_port_base(), "routed", OMNIRACE_CONNECT=f"tcp/127.0.0.1:{port}")
+    env = service_env(find_free_port_base(), "routed", OMNIRACE_CONNECT=f"tcp/127.0.0.1:{port}")
+    router = ServiceProcess("router", ["router", "--config", str(REPO / "deploy/zenoh/router.json5"),
+                                       "--listen", f"tcp/127.0.0.1:{port}"], env, module="common.cli")
+    echo = ServiceProcess("echo", [], env, module="tests.echo_service")
+    try:
         alive = threading.Event()
         with open_session(BusConfig(vehicle="routed", connect=(f"tcp/127.0.0.1:{port}",))) as client:
             client.liveliness().declare_subscriber(
                 "omnirace/routed/alive/echo", lambda s: alive.set() if s.kind == zenoh.SampleKind.PUT else None,
                 history=True)
-            echo = ServiceProcess("echo", [], env, module="tests.echo_service")
-            try:
-                assert alive.wait(30), echo.output
-                out = subprocess.run([sys.executable, "-m", "common.cli", "status", "--json"], env=env, cwd=REPO,
-                                     capture_output=True, text=True, timeout=60)
-                rows = [json.loads(line) for line in out.stdout.splitlines()]
-                assert [r["service"] for r in rows] == ["echo"] and rows[0]["vehicle"] == "routed", out.stderr
-            finally:
-                echo.terminate()
+            assert alive.wait(30), echo.output + router.output
+        out = subprocess.run([sys.executable, "-m", "common.cli", "status", "--json"], env=env, cwd=REPO,
+                             capture_output=True, text=True, timeout=60)
+        rows = [json.loads(line) for line in out.stdout.splitlines()]
+        assert [r["service"] for r in rows] == ["echo"] and rows[0]["vehicle"] == "routed", out.stderr
+    finally:
+        echo.terminate()
+        assert router.terminate() == 0, router.output
