@@ -114,3 +114,16 @@ def test_services_run_as_clients_of_a_router():
     finally:
         echo.terminate()
         assert router.terminate() == 0, router.output
+
+
+def test_core_image_services_import_no_heavy_dependency():
+    """flightlink, arbiter, gesture and sim run from the core install: no OpenCV, MediaPipe, torch or matplotlib."""
+    code = (
+        "import sys\n"
+        "import services.flightlink.main, services.arbiter.main, services.gesture.main, services.sim.main\n"
+        "heavy = sorted(m for m in ('cv2', 'mediapipe', 'torch', 'matplotlib') if m in sys.modules)\n"
+        "print(','.join(heavy))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "", f"the core services import {out.stdout.strip()}"
