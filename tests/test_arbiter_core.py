@@ -217,8 +217,9 @@ def test_every_rule_of_the_shipped_grammar_fires_in_its_state():
     grammar = load_grammar()
     expected_action = {RuleAction.ARM: Action.ARM, RuleAction.DISARM: Action.DISARM,
                        RuleAction.TAKEOFF: Action.TAKEOFF, RuleAction.LAND: Action.LAND}
-    for rule in grammar.rules:
-        state = sorted(rule.states)[0]
+    tried = set()
+    for rule, state in [(ru, st) for ru in grammar.rules for st in sorted(ru.states)]:
+        tried.add(state)
         r = Rig(grammar)
         if state is Phase.ARMED:
             r.to_armed()
@@ -239,6 +240,7 @@ def test_every_rule_of_the_shipped_grammar_fires_in_its_state():
             assert r.core.speed == rule.value, rule
         elif rule.action is RuleAction.CONTROL:
             assert r.core.phase is Phase.CONTROL, rule
+    assert tried == {Phase.DISARMED, Phase.ARMED, Phase.TAKING_OFF, Phase.FLYING}
 
 
 def test_okay_leaves_control_and_starts_the_landing_sequence():
@@ -581,6 +583,40 @@ def test_no_setpoints_when_telemetry_says_not_airborne():
     r.airborne = False  # e.g. landed by the autopilot's own failsafe
     cmd = r.frame(G.FIVE)
     assert cmd.setpoint.is_zero() and r.core.phase is Phase.ARMED
+
+
+def test_stale_telemetry_in_control_hovers():
+    r = Rig()
+    r.to_control()
+    r.frame(G.FIVE)
+    r.pose = pose(pitch_deg=25)
+    assert not r.hold(G.FIVE, 0.5)[-1].setpoint.is_zero()
+    r.telemetry_on = False
+    cmds = r.hold(G.FIVE, 1.2)
+    assert cmds[-1].setpoint.is_zero() and "vehicle state unknown" in cmds[-1].note
+
+
+def test_a_takeoff_that_never_leaves_the_ground_times_out():
+    r = Rig(safety=SafetyRules(takeoff_timeout_s=5.0))
+    r.to_armed()
+    r.answers = False
+    r.sequence(G.OKAY, G.ONE)
+    assert r.core.phase is Phase.TAKING_OFF
+    r.settle(5.0)
+    assert r.core.phase is Phase.ARMED and "not airborne" in r.core.note
+
+
+def test_after_touchdown_still_armed_returns_to_armed():
+    r = Rig(safety=SafetyRules(landed_settle_s=2.0))
+    r.to_flying()
+    r.answers = False
+    r.sequence(G.OKAY, G.TWO)
+    assert r.core.phase is Phase.LANDING
+    r.airborne = False  # touched down; the autopilot has not disarmed yet
+    r.settle(1.5)
+    assert r.core.phase is Phase.LANDING
+    r.settle(1.0)
+    assert r.core.phase is Phase.ARMED
 
 
 def test_control_cannot_start_on_the_ground():

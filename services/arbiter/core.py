@@ -261,6 +261,7 @@ class Arbiter:
         return self._note
 
     def status(self) -> dict[str, Any]:
+        sp = self._setpoint()
         return {
             "mode": self.phase.name,
             "speed": self.speed,
@@ -269,6 +270,7 @@ class Arbiter:
             "note": self.note,
             "summary": f"{self.phase.name}, speed {self.speed}",
             "pending_action": self._pending.action.value if self._pending else "",
+            "setpoint": [round(v, 3) for v in (sp.forward, sp.right, sp.down, sp.yaw_rate)],
             "services": {k: ("alive" if v else "gone") for k, v in sorted(self._alive.items())},
             "neutral_pose": list(self.mapper.neutral) if self.mapper.neutral else None,
         }
@@ -376,9 +378,11 @@ class Arbiter:
             why = f"pose invalid{': ' + hand.pose.reason if hand.pose is not None and hand.pose.reason else ''}"
         elif not self._gesture_flies(now):
             g = self._gesture
-            label = g.label.value if g is not None and g.hand_detected else "no hand"
-            low = g is not None and g.label is self.grammar.control.fly
-            why = f"gesture {label}{' (low confidence)' if low else ''}"
+            if g is None or not g.hand_detected:
+                why = "hand lost"  # the gesture service saw no hand before the hand message said so
+            else:
+                low = g.label is self.grammar.control.fly
+                why = f"gesture {g.label.value}{' (low confidence)' if low else ''}"
         if why:
             self._demand = _ZERO
             self._control_note = f"hover: {why}"
