@@ -240,12 +240,17 @@ class Publisher:
         self._counters = counters
         self._pub = declare_raw_publisher(session, key, msg_type, qos)
 
+    @property
+    def matching(self) -> bool:
+        """Whether a subscriber of this key is known now."""
+        return bool(self._pub.matching_status.matching)
+
     def wait_matched(self, timeout: float) -> bool:
         """Block until a subscriber of this key is known (True) or `timeout` passes (False)."""
         matched = threading.Event()
         listener = self._pub.declare_matching_listener(lambda status: matched.set() if status.matching else None)
         try:
-            return bool(self._pub.matching_status) or matched.wait(timeout)
+            return self.matching or matched.wait(timeout)
         finally:
             listener.undeclare()
 

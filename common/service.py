@@ -52,6 +52,7 @@ class ServiceContext:
         self._threads: list[threading.Thread] = []
         self.fatal = ""  # why the service stopped by itself, if it did
         self._seq = 0
+        self._status_seq = 0
         self._seq_lock = threading.Lock()
 
     # --- wiring
@@ -65,6 +66,12 @@ class ServiceContext:
         with self._seq_lock:
             self._seq += 1
             return self._seq
+
+    def _next_status_seq(self) -> int:
+        # status replies have their own numbering so that a data stream's seq has no gaps
+        with self._seq_lock:
+            self._status_seq += 1
+            return self._status_seq
 
     def status_details(self, fn: Callable[[], dict[str, Any]]) -> None:
         """Add a function whose dict goes into `ServiceStatus.details` on every status query."""
@@ -126,7 +133,7 @@ class ServiceContext:
                 details["details_error"] = str(e)
         c = self.counters
         return ServiceStatus(
-            header=new_header(self.name, self.next_seq()),
+            header=new_header(self.name, self._next_status_seq()),
             service=self.name,
             vehicle=self.bus.keys.vehicle,
             state=self.state,

@@ -178,7 +178,7 @@ def test_spy_prints_json_lines_and_a_marker_for_undecodable_payloads(mesh):
         probe = s.declare_publisher(gesture_key)
         ready = threading.Event()
         probe.declare_matching_listener(lambda st: ready.set() if st.matching else None)
-        assert ready.wait(20) or probe.matching_status
+        assert probe.matching_status.matching or ready.wait(20)
         hand_pub.put(encode(Hand(header=new_header("test", 5), detected=False)))  # echo answers on gesture
         probe.put(b"\x00garbage")
         out, err = spy.communicate(timeout=30)

@@ -251,3 +251,20 @@ def test_metric_from_depth_and_fallback_to_palm_size() -> None:
     assert back.depth_source is DepthSource.DEPTH and back.pose is not None and back.pose.valid
     assert back.header.seq == 9 and set(back.header.stamps) == {"capture", "handpose"}
     assert back.valid is not None and back.valid.numpy().all()
+
+
+def test_vectorised_window_median_matches_a_per_pixel_reference() -> None:
+    from services.handpose.core import window_medians
+
+    rng = np.random.default_rng(0)
+    d = (rng.integers(0, 5, (50, 60)) * rng.integers(0, 3000, (50, 60))).astype(np.uint16)
+    px = np.column_stack([rng.uniform(-3, 63, 400), rng.uniform(-3, 53, 400)])
+    got = window_medians(d, px, 2)
+    for (u, v), g in zip(px, got, strict=True):
+        iu, iv = int(np.round(u)), int(np.round(v))
+        expected = 0.0
+        if 0 <= iu < 60 and 0 <= iv < 50:
+            win = d[max(0, iv - 2): iv + 3, max(0, iu - 2): iu + 3]
+            nz = win[win > 0]
+            expected = float(np.median(nz)) if nz.size else 0.0
+        assert g == expected, (u, v)

@@ -30,7 +30,7 @@ def test_record_keeps_every_payload_and_replay_publishes_it_again(mesh: Mesh, tm
                                   congestion_control=zenoh.CongestionControl.BLOCK)
         ready = threading.Event()
         listener = pub.declare_matching_listener(lambda st: ready.set() if st.matching else None)
-        assert ready.wait(20) or pub.matching_status, "the recorder never subscribed"
+        assert pub.matching_status.matching or ready.wait(20), "the recorder never subscribed"
         listener.undeclare()
         for p in payloads:
             pub.put(p)

@@ -12,6 +12,7 @@ import cv2
 from common.bus import BusConfig, Publisher
 from common.config import ConfigError, load, option
 from common.keys import Stream
+from common.messages import Intrinsics
 from common.service import ServiceContext, StartupError, run_service
 from services.capture.core import (
     DEFAULT_SIZE,
@@ -20,6 +21,7 @@ from services.capture.core import (
     RateStats,
     SourceSpec,
     build_frame,
+    gap_drops,
     parse_source,
     resolve_intrinsics,
 )
@@ -36,6 +38,8 @@ class CaptureConfig:
     realtime: bool = option(True, "pace videos, bags and image folders at their own rate; --no-realtime publishes "
                                   "as fast as frames can be read")
     loop: bool = option(False, "at the end of a video, bag or image folder start again (else the service stops)")
+    mirror: bool = option(False, "flip frames left-right, for a camera that delivers a mirrored (selfie) view: "
+                                 "handedness is defined on un-mirrored images")
     jpeg: bool = option(False, "publish colour as JPEG (for remote links) instead of raw BGR")
     jpeg_quality: int = option(85, "JPEG quality, 1-100")
     width: int = option(DEFAULT_SIZE[0], "camera width to request (and of the synthetic source)")
@@ -71,15 +75,6 @@ class CaptureConfig:
         return parse_source(self.source)
 
 
-def _has_subscriber(pub: Publisher) -> bool:
-    # common.bus.Publisher does not expose zenoh's matching status; read it from the wrapped publisher
-    raw = getattr(pub, "_pub", None)
-    try:
-        return bool(raw.matching_status.matching) if raw is not None else True
-    except Exception:
-        return True
-
-
 class Capturer:
     """The capture loop: read, pace, encode, publish; counts frames and drops for the status."""
 
@@ -90,6 +85,7 @@ class Capturer:
         self.period = 1.0 / source.nominal_fps
         self.ended = False
         self.loops = 0
+        self.seq = 0  # our own: ctx.next_seq() also numbers status replies, and a gap would look like a drop
         self._lock = threading.Lock()
 
     def details(self) -> dict[str, Any]:
@@ -103,10 +99,10 @@ class Capturer:
         if not (self.source.recorded and self.cfg.wait_subscriber_s > 0):
             return
         deadline = time.monotonic() + self.cfg.wait_subscriber_s
-        while not _has_subscriber(self.pub) and time.monotonic() < deadline:
+        while not self.pub.matching and time.monotonic() < deadline:
             if self.ctx.stop.wait(0.05):
                 return
-        if not _has_subscriber(self.pub):
+        if not self.pub.matching:
             self.ctx.log.warning("no subscriber after %.1f s: playing %s anyway", self.cfg.wait_subscriber_s,
                                  self.source.name)
 
@@ -114,6 +110,7 @@ class Capturer:
         self.wait_for_subscriber()
         stop = self.ctx.stop
         paced = self.source.recorded and self.cfg.realtime
+        prev_t: float | None = None
         while not stop.is_set():
             cap = self.source.read()
             if cap is None:
@@ -127,6 +124,13 @@ class Capturer:
                     self.ended = True
                 stop.set()
                 return
+            if not self.source.recorded:
+                # a live camera's own clock shows the frames it dropped before we saw them
+                missed = gap_drops(prev_t, cap.media_time, self.period)
+                prev_t = cap.media_time
+                if missed:
+                    with self._lock:
+                        self.stats.drop(missed)
             if paced:
                 if self.pacer.late(cap.media_time, self.period):
                     with self._lock:
@@ -139,21 +143,26 @@ class Capturer:
 
     def publish(self, cap: Captured) -> None:
         capture_time = time.time()
-        bgr = cap.bgr
+        bgr, depth = cap.bgr, cap.depth
         h, w = bgr.shape[:2]
         intr = cap.intrinsics
         if intr is None or (intr.width, intr.height) != (w, h):
             c = self.cfg
             intr = resolve_intrinsics(w, h, c.fx, c.fy, c.cx, c.cy, c.hfov_deg)
-        seq = self.ctx.next_seq()
+        if self.cfg.mirror:
+            bgr = cv2.flip(bgr, 1)
+            depth = cv2.flip(depth, 1) if depth is not None else None
+            intr = Intrinsics(width=w, height=h, fx=intr.fx, fy=intr.fy, cx=(w - 1) - intr.cx, cy=intr.cy)
+        self.seq += 1
+        seq = self.seq
         if self.cfg.jpeg:
             ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, self.cfg.jpeg_quality])
             if not ok:
                 raise RuntimeError("JPEG encoding failed")
-            frame = build_frame(self.source.name, seq, jpeg=buf.tobytes(), size=(w, h), depth=cap.depth,
+            frame = build_frame(self.source.name, seq, jpeg=buf.tobytes(), size=(w, h), depth=depth,
                                 depth_scale=cap.depth_scale, intrinsics=intr, capture_time=capture_time)
         else:
-            frame = build_frame(self.source.name, seq, bgr=bgr, depth=cap.depth, depth_scale=cap.depth_scale,
+            frame = build_frame(self.source.name, seq, bgr=bgr, depth=depth, depth_scale=cap.depth_scale,
                                 intrinsics=intr, capture_time=capture_time)
         self.pub.put(frame)
         with self._lock:

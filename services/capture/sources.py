@@ -231,22 +231,18 @@ class RealSenseSource:
         if bag is not None and not bag.is_file():
             raise StartupError(f"bag {bag}: no such file")
         self._pipe = rs.pipeline()
-        conf = rs.config()
+        self._conf = rs.config()
         if bag is not None:
-            conf.enable_device_from_file(str(bag), repeat_playback=False)
+            self._conf.enable_device_from_file(str(bag), repeat_playback=False)
         else:
             rate = int(fps) if fps > 0 else 30
-            conf.enable_stream(rs.stream.color, width, height, rs.format.bgr8, rate)
-            conf.enable_stream(rs.stream.depth, width, height, rs.format.z16, rate)
+            self._conf.enable_stream(rs.stream.color, width, height, rs.format.bgr8, rate)
+            self._conf.enable_stream(rs.stream.depth, width, height, rs.format.z16, rate)
+        profile = self._start()
         try:
-            profile = self._pipe.start(conf)
-        except RuntimeError as e:
-            raise StartupError(f"{self.name}: cannot start ({e})") from None
-        self._playback = None
-        if bag is not None:
-            self._playback = profile.get_device().as_playback()
-            self._playback.set_real_time(False)  # we pace by the recording's timestamps
-        self.depth_scale = float(profile.get_device().first_depth_sensor().get_depth_scale())
+            self.depth_scale = float(profile.get_device().first_depth_sensor().get_depth_scale())
+        except RuntimeError:  # a recording without depth
+            self.depth_scale = 0.001
         cprof = profile.get_stream(rs.stream.color).as_video_stream_profile()
         i = cprof.get_intrinsics()
         self.intrinsics = Intrinsics(width=i.width, height=i.height, fx=i.fx, fy=i.fy, cx=i.ppx, cy=i.ppy)
@@ -254,17 +250,28 @@ class RealSenseSource:
         self._align = rs.align(rs.stream.color)
         self._t0: float | None = None
 
-    def read(self) -> Captured | None:
+    def _start(self) -> Any:
         try:
-            frames = self._pipe.wait_for_frames(5000)
+            profile = self._pipe.start(self._conf)
         except RuntimeError as e:
-            if self.recorded:
-                return None  # the recording ended
-            raise RuntimeError(f"{self.name}: no frames ({e})") from None
-        frames = self._align.process(frames)
-        color, depth = frames.get_color_frame(), frames.get_depth_frame()
-        if not color:
-            return self.read() if not self.recorded else None
+            raise StartupError(f"{self.name}: cannot start ({e})") from None
+        if self.recorded:
+            # we pace by the recording's own timestamps; real-time playback would drop frames when we are slow
+            profile.get_device().as_playback().set_real_time(False)
+        return profile
+
+    def read(self) -> Captured | None:
+        while True:
+            try:
+                frames = self._pipe.wait_for_frames(5000)
+            except RuntimeError as e:
+                if self.recorded:
+                    return None  # the recording ended
+                raise RuntimeError(f"{self.name}: no frames ({e})") from None
+            frames = self._align.process(frames)
+            color, depth = frames.get_color_frame(), frames.get_depth_frame()
+            if color:
+                break
         t_ms = float(color.get_timestamp())
         if self._t0 is None:
             self._t0 = t_ms
@@ -276,9 +283,10 @@ class RealSenseSource:
                         intrinsics=self.intrinsics)
 
     def rewind(self) -> bool:
-        if self._playback is None:
+        if not self.recorded:
             return False
-        self._playback.seek(0)
+        self.close()
+        self._start()  # a fresh start plays the file from its beginning
         self._t0 = None
         return True
 

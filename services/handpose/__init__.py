@@ -4,7 +4,8 @@ Handedness convention: `Hand.handedness` (and `HandDetection.handedness`) is the
 seen in a NON-mirrored camera image (what a camera delivers; no selfie flip). MediaPipe Tasks already labels
 un-mirrored images that way (verified on the real photos by the chirality of the world landmarks), so the label
 passes through `landmarker.MEDIAPIPE_LABEL_TO_HAND` unchanged; the legacy API's selfie assumption does not apply.
-If a source delivers mirrored images (some webcam drivers do), flip the image, not the label.
+If a source delivers mirrored images (some webcam drivers do), flip the image (`omnirace capture --mirror`), not
+the label.
 
 Modules: core (pure math and message building), landmarker (the only mediapipe import), models (bundle
 provisioning, `omnirace models`), tools (`omnirace hand detect`), bench (`omnirace bench handpose`), main (service).

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.geometry import is_rotation, matrix_to_quaternion, matrix_to_rpy
+from common.geometry import matrix_to_quaternion, matrix_to_rpy
 from common.messages import (
     NUM_LANDMARKS,
     Array,
@@ -88,22 +88,41 @@ def select_operator(detections: list[HandDetection], choice: OperatorHand) -> Ha
 # Depth and deprojection
 
 
-def depth_at(depth: np.ndarray, u: float, v: float, radius: int = 2) -> int:
-    """Median of the non-zero depth values in the (2r+1)^2 window around pixel (u, v); 0 when none or outside."""
-    if not (math.isfinite(u) and math.isfinite(v)):
-        return 0
+def window_medians(depth: np.ndarray, px: np.ndarray, radius: int = 2) -> np.ndarray:
+    """Per pixel (N, 2): the median of the non-zero depth values in its (2r+1)^2 window; 0 where there are none.
+
+    A window is clipped at the image border; a pixel outside the image (or not finite) has no depth. Vectorised:
+    this runs for 21 landmarks on every frame.
+    """
     h, w = depth.shape
-    iu, iv = int(round(u)), int(round(v))
-    if not (0 <= iu < w and 0 <= iv < h):
-        return 0
-    win = depth[max(0, iv - radius): iv + radius + 1, max(0, iu - radius): iu + radius + 1]
-    nz = win[win > 0]
-    return int(np.median(nz)) if nz.size else 0
+    p = np.asarray(px, dtype=np.float64).reshape(-1, 2)
+    finite = np.isfinite(p).all(axis=1)
+    iu = np.where(finite, np.round(np.where(finite, p[:, 0], -1)), -1).astype(np.int64)
+    iv = np.where(finite, np.round(np.where(finite, p[:, 1], -1)), -1).astype(np.int64)
+    inside = finite & (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
+    off = np.arange(-radius, radius + 1)
+    du, dv = np.meshgrid(off, off)
+    uu = iu[:, None] + du.ravel()[None, :]
+    vv = iv[:, None] + dv.ravel()[None, :]
+    ok = inside[:, None] & (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
+    vals = np.where(ok, depth[np.clip(vv, 0, h - 1), np.clip(uu, 0, w - 1)], 0).astype(np.float64)
+    n = (vals > 0).sum(axis=1)
+    vals[vals <= 0] = np.inf  # unknown depth sorts last and is never a median
+    vals.sort(axis=1)
+    rows = np.arange(len(vals))
+    lo = vals[rows, np.maximum(n - 1, 0) // 2]
+    hi = vals[rows, np.maximum(n, 1) // 2 - (n == 0)]
+    return np.where(n > 0, (lo + hi) / 2.0, 0.0)
+
+
+def depth_at(depth: np.ndarray, u: float, v: float, radius: int = 2) -> float:
+    """Median of the non-zero depth values (depth units) in the window around pixel (u, v); 0 when none."""
+    return float(window_medians(depth, np.array([[u, v]]), radius)[0])
 
 
 def landmark_depths(depth: np.ndarray, px: np.ndarray, depth_scale: float, radius: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """(z metres (21,), valid (21,)) from an aligned depth image; invalid landmarks have z = 0."""
-    z = np.array([depth_at(depth, float(u), float(v), radius) for u, v in px], dtype=np.float64) * depth_scale
+    z = window_medians(depth, px, radius) * depth_scale
     valid = np.isfinite(z) & (z > 0)
     return np.where(valid, z, 0.0), valid
 
@@ -164,6 +183,11 @@ def fit_from_palm_size(px: np.ndarray, world: np.ndarray, intr: Intrinsics,
 # Palm pose
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    # np.cross costs ~0.1 ms in argument handling; this runs twice per frame
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def palm_rotation(a: np.ndarray, b: np.ndarray, c: np.ndarray, handedness: Handedness) -> tuple[np.ndarray | None, str]:
     """The palm frame R = [X Y Z] from wrist, index MCP and pinky MCP, or (None, reason) for degenerate input."""
     pts = np.array([a, b, c], dtype=np.float64)
@@ -173,7 +197,7 @@ def palm_rotation(a: np.ndarray, b: np.ndarray, c: np.ndarray, handedness: Hande
     lab, lac = float(np.linalg.norm(ab)), float(np.linalg.norm(ac))
     if lab < MIN_SEGMENT_M or lac < MIN_SEGMENT_M or np.linalg.norm(pts[1] - pts[2]) < MIN_SEGMENT_M:
         return None, "palm points coincide"
-    normal = np.cross(ac, ab)
+    normal = _cross(ac, ab)
     if np.linalg.norm(normal) < MIN_SIN_ANGLE * lab * lac:
         return None, "palm points are collinear"
     z = normal / np.linalg.norm(normal)
@@ -182,9 +206,9 @@ def palm_rotation(a: np.ndarray, b: np.ndarray, c: np.ndarray, handedness: Hande
     am = pts.mean(axis=0) - pts[0]
     am = am - np.dot(am, z) * z  # re-orthogonalise against the normal
     x = am / np.linalg.norm(am)
-    y = np.cross(z, x)
+    y = _cross(z, x)
     r = np.column_stack([x, y, z])
-    if not is_rotation(r, 1e-6):
+    if not (np.abs(r.T @ r - np.eye(3)).max() < 1e-6 and abs(np.linalg.det(r) - 1.0) < 1e-6):
         return None, "palm frame is not a rotation"
     return r, ""
 

@@ -25,7 +25,7 @@ log = logging.getLogger("omnirace.handpose.landmarker")
 # MediaPipe Tasks labels the hand as it appears in an un-mirrored image (unlike the legacy API, which assumed a
 # selfie view). Checked on the real photos of ../shared/data/hands against the chirality of the metric world
 # landmarks (fingertips lie on the side AB x AC points to only for a right hand; tests/test_handpose_photos.py),
-# so the labels map through unchanged. A mirrored source must flip its image, not this table.
+# so the labels map through unchanged. A mirrored source must flip its image (capture --mirror), not this table.
 MEDIAPIPE_LABEL_TO_HAND = {"Right": Handedness.RIGHT, "Left": Handedness.LEFT}
 
 

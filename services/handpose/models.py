@@ -20,11 +20,18 @@ from common.service import StartupError
 
 WHEEL_REQUIREMENT = "mediapipe==0.10.21"
 BUNDLE_NAME = "hand_landmarker.task"
-# bundle member name -> path inside the wheel
-BUNDLE_MEMBERS = {
-    "hand_detector.tflite": "mediapipe/modules/palm_detection/palm_detection_full.tflite",
-    "hand_landmarks_detector.tflite": "mediapipe/modules/hand_landmark/hand_landmark_full.tflite",
+DETECTOR_SOURCE = "mediapipe/modules/palm_detection/palm_detection_full.tflite"  # the lite one has no metadata
+# landmark model variant -> (cached bundle name, path inside the wheel); full is the default and the accurate one,
+# lite about halves the per-frame time on a slow CPU
+VARIANTS = {
+    "full": (BUNDLE_NAME, "mediapipe/modules/hand_landmark/hand_landmark_full.tflite"),
+    "lite": ("hand_landmarker_lite.task", "mediapipe/modules/hand_landmark/hand_landmark_lite.tflite"),
 }
+
+
+def bundle_members(variant: str = "full") -> dict[str, str]:
+    """Bundle member name -> path inside the wheel."""
+    return {"hand_detector.tflite": DETECTOR_SOURCE, "hand_landmarks_detector.tflite": VARIANTS[variant][1]}
 MODEL_DIR_ENV = "OMNIRACE_MODEL_DIR"
 HAND_MODEL_ENV = "OMNIRACE_HAND_MODEL"
 HOW_TO_GET = "run `omnirace models fetch` (downloads it from PyPI once) or pass --hand-model PATH to an official hand_landmarker.task"
@@ -43,8 +50,8 @@ def cache_dir() -> Path:
     return Path(raw).expanduser() if raw else Path.home() / ".cache" / "omnirace" / "models"
 
 
-def cached_model_path() -> Path:
-    return cache_dir() / BUNDLE_NAME
+def cached_model_path(variant: str = "full") -> Path:
+    return cache_dir() / VARIANTS[variant][0]
 
 
 def resolve_model_path(explicit: Path | None = None) -> Path:
@@ -60,14 +67,14 @@ def resolve_model_path(explicit: Path | None = None) -> Path:
     return path
 
 
-def build_bundle(wheel: Path, out: Path) -> Path:
+def build_bundle(wheel: Path, out: Path, variant: str = "full") -> Path:
     """Write the uncompressed bundle from the two model files of a mediapipe wheel (atomically)."""
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + f".{os.getpid()}.part")
     try:
         with zipfile.ZipFile(wheel) as whl, zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as task:
             names = set(whl.namelist())
-            for member, source in BUNDLE_MEMBERS.items():
+            for member, source in bundle_members(variant).items():
                 if source not in names:
                     raise FetchError(f"{wheel.name} has no {source}")
                 task.writestr(zipfile.ZipInfo(member, date_time=(2025, 1, 1, 0, 0, 0)), whl.read(source),
@@ -104,9 +111,9 @@ def download_wheel(dest: Path) -> Path:
     return wheels[0]
 
 
-def fetch(force: bool = False) -> Path:
+def fetch(force: bool = False, variant: str = "full") -> Path:
     """The cached bundle, built from the PyPI wheel unless it is already there and loads."""
-    out = cached_model_path()
+    out = cached_model_path(variant)
     if out.is_file() and not force:
         try:
             check_loads(out)
@@ -115,7 +122,7 @@ def fetch(force: bool = False) -> Path:
             pass  # a damaged cache entry is rebuilt below
     with tempfile.TemporaryDirectory(prefix="omnirace-models-") as tmp:
         wheel = download_wheel(Path(tmp))
-        build_bundle(wheel, out)
+        build_bundle(wheel, out, variant)
     check_loads(out)
     return out
 
@@ -130,11 +137,13 @@ def main(argv: list[str] | None = None) -> int:
     f = sub.add_parser("fetch", help=f"build {BUNDLE_NAME} from the {WHEEL_REQUIREMENT} wheel on PyPI, cache it, check "
                                      "that it loads, print its path (no download when cached)")
     f.add_argument("--force", action="store_true", help="rebuild even when a cached bundle loads")
+    f.add_argument("--lite", action="store_true", help="use the lite landmark model (faster, a little less accurate); "
+                                                       "cached as hand_landmarker_lite.task, pass it with --hand-model")
     sub.add_parser("path", help="print the path of the model the services would use (exit 1 if there is none)")
     args = p.parse_args(argv)
     if args.cmd == "fetch":
         try:
-            print(fetch(force=args.force))
+            print(fetch(force=args.force, variant="lite" if args.lite else "full"))
         except FetchError as e:
             print(f"omnirace models fetch: {e}", file=sys.stderr)
             return 1

@@ -1,0 +1,134 @@
+"""`omnirace bench handpose`: per-frame latency in VIDEO mode at 848x480 on the real videos, and our share.
+
+Each frame goes the way it goes in the service: the `Frame` payload bytes are decoded, MediaPipe runs, the
+operator's hand is chosen, its metric landmarks and pose computed, the `Hand` built and encoded. "ours" is
+all of that except the MediaPipe call itself. Targets on the project's 2-core machine: <= 10 ms median per
+tracked frame, <= 2 ms ours.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from common.messages import Frame, decode, encode
+from services.capture.core import build_frame, resolve_intrinsics
+from services.handpose.landmarker import Landmarker
+from services.handpose.main import HandposeConfig, HandTracker
+from services.handpose.models import ModelMissingError, resolve_model_path
+
+DEFAULT_VIDEOS = ("samples_hand_landmarker_test_video.mp4", "samples_gesture_recognizer_test_video.mp4")
+
+
+def default_video_dir() -> Path:
+    env = os.environ.get("OMNIRACE_SHARED")
+    root = Path(env) if env else Path(__file__).resolve().parents[3] / "shared"
+    return root / "data" / "videos"
+
+
+def load_frames(path: Path, size: tuple[int, int], limit: int) -> list[np.ndarray]:
+    cap = cv2.VideoCapture(str(path))
+    out = []
+    try:
+        while len(out) < limit or limit <= 0:
+            ok, img = cap.read()
+            if not ok:
+                break
+            out.append(cv2.resize(img, size, interpolation=cv2.INTER_AREA) if img.shape[1::-1] != size else img)
+    finally:
+        cap.release()
+    return out
+
+
+def synthetic_depth(size: tuple[int, int]) -> np.ndarray:
+    w, h = size
+    d = np.full((h, w), 600, np.uint16)  # the hand plane at 0.6 m, with the holes of a real sensor
+    d[::5, ::7] = 0
+    return d
+
+
+def run_one(model: Path, frames: list[np.ndarray], fps: float, depth: bool, num_hands: int) -> dict[str, float]:
+    h, w = frames[0].shape[:2]
+    intr = resolve_intrinsics(w, h, hfov_deg=69.0)
+    d = synthetic_depth((w, h)) if depth else None
+    payloads = [encode(build_frame("bench", i + 1, bgr=img, depth=d, intrinsics=intr, capture_time=1000.0 + i / fps))
+                for i, img in enumerate(frames)]
+    total, mp, detected = [], [], 0
+    cfg = HandposeConfig(num_hands=num_hands)
+    with Landmarker(model, video=True, num_hands=num_hands) as lm:
+        tracker = HandTracker(cfg, lm)
+        start = time.perf_counter()
+        for data in payloads:
+            t0 = time.perf_counter()
+            hand = tracker.process(decode(data, Frame))
+            encode(hand)
+            total.append(time.perf_counter() - t0)
+            mp.append(lm.last_call_s)
+            detected += int(hand.detected)
+        wall = time.perf_counter() - start
+    tot, mpa = np.array(total) * 1000, np.array(mp) * 1000
+    ours = tot - mpa
+    return {"frames": len(frames), "detected": detected, "fps_sustained": len(frames) / wall,
+            "ms_median": float(np.median(tot)), "ms_p95": float(np.percentile(tot, 95)),
+            "ms_mediapipe_median": float(np.median(mpa)), "ms_ours_median": float(np.median(ours)),
+            "ms_ours_p95": float(np.percentile(ours, 95)), "ours_share": float(ours.sum() / tot.sum())}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="omnirace bench handpose", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("videos", nargs="*", type=Path, help="videos to use (default: the two real test videos)")
+    p.add_argument("--hand-model", type=Path, help="hand_landmarker.task (default: the cache)")
+    p.add_argument("--size", default="848x480", help="frame size WxH the videos are resized to (default 848x480)")
+    p.add_argument("--frames", type=int, default=0, help="frames per video (default all)")
+    p.add_argument("--num-hands", type=int, default=1, help="hands MediaPipe looks for (default 1)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["handpose"]:  # `omnirace bench handpose ...` may pass its own word on
+        argv = argv[1:]
+    args = p.parse_args(argv)
+    try:
+        model = resolve_model_path(args.hand_model)
+        w, h = (int(v) for v in args.size.lower().split("x"))
+    except ModelMissingError as e:
+        print(f"omnirace bench handpose: {e}", file=sys.stderr)
+        return 1
+    except ValueError:
+        p.error(f"--size {args.size!r} must look like 848x480")
+    videos = args.videos or [default_video_dir() / v for v in DEFAULT_VIDEOS]
+    rows = []
+    for v in videos:
+        if not v.is_file():
+            print(f"omnirace bench handpose: no video {v}", file=sys.stderr)
+            return 1
+        cap = cv2.VideoCapture(str(v))
+        fps = cap.get(cv2.CAP_PROP_FPS) or 30.0
+        cap.release()
+        frames = load_frames(v, (w, h), args.frames)
+        if not frames:
+            print(f"omnirace bench handpose: {v} has no readable frame", file=sys.stderr)
+            return 1
+        for depth in (False, True):
+            r = run_one(model, frames, fps, depth, args.num_hands)
+            rows.append({"video": v.name, "size": f"{w}x{h}", "depth": depth, **r})
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    print(f"handpose, MediaPipe VIDEO mode, {w}x{h}, num_hands={args.num_hands}, {os.cpu_count()} cores; "
+          "ms per frame from Frame payload received to Hand encoded")
+    head = f"{'video':44s} {'depth':5s} {'frames':>6s} {'hand':>5s} {'median':>7s} {'p95':>7s} {'mediapipe':>9s} " \
+           f"{'ours':>6s} {'ours p95':>8s} {'share':>6s} {'fps':>6s}"
+    print(head)
+    for r in rows:
+        print(f"{r['video']:44s} {'yes' if r['depth'] else 'no':5s} {r['frames']:6d} {r['detected']:5d} "
+              f"{r['ms_median']:7.2f} {r['ms_p95']:7.2f} {r['ms_mediapipe_median']:9.2f} {r['ms_ours_median']:6.2f} "
+              f"{r['ms_ours_p95']:8.2f} {100 * r['ours_share']:5.1f}% {r['fps_sustained']:6.1f}")
+    print("targets: median <= 10 ms per tracked frame, ours <= 2 ms")
+    return 0
