@@ -182,7 +182,7 @@ def cmd_status(argv: list[str]) -> int:
     if not rows:
         print(f"no live services on {cfg.keys.prefix}")
         return 0
-    print(f"{'service':<11} {'state':<9} {'pid':>7} {'uptime':>8} {'recv':>8} {'pub':>8} {'rej':>6}  details")
+    print(f"{'service':<11} {'state':<9} {'pid':>7} {'uptime':>8} {'recv':>8} {'pub':>8} {'rej':>6} {'err':>5}  details")
     for name, st in rows:
         if isinstance(st, str):
             print(f"{name:<11} {st}")
@@ -191,7 +191,7 @@ def cmd_status(argv: list[str]) -> int:
         if st.last_error:
             details += f" last_error={st.last_error!r}"
         print(f"{name:<11} {st.state.value:<9} {st.pid:>7} {st.uptime:>7.1f}s {st.received:>8} {st.published:>8} "
-              f"{st.rejected:>6}  {details}")
+              f"{st.rejected:>6} {st.errors:>5}  {details}")
     return 0
 
 

@@ -17,6 +17,7 @@ import numpy as np
 
 SCHEMA_VERSION = 1
 NUM_LANDMARKS = 21
+MAX_TIME = 1e11  # seconds since the epoch (year 5138): anything later is a corrupt clock, not a time
 
 
 class MessageError(ValueError):
@@ -131,6 +132,13 @@ class Header(msgspec.Struct, kw_only=True):
     seq: int = 0
     capture_time: float = 0.0
     stamps: dict[str, float] = {}
+
+    def __post_init__(self) -> None:
+        times = (self.capture_time, *self.stamps.values())
+        if not all(math.isfinite(t) and 0.0 <= t < MAX_TIME for t in times):
+            raise ValueError("header times must be finite seconds since the epoch")
+        if len(self.stamps) > 32 or self.seq < 0:
+            raise ValueError("bad header: negative seq or too many stage stamps")
 
     def stamped(self, stage: str, seq: int, now: float | None = None) -> Header:
         """The header of a message derived from this one, finished by `stage` now."""
@@ -287,6 +295,8 @@ class Frame(Message):
         elif not self.jpeg:
             raise ValueError("jpeg frame without jpeg bytes")
         _check_shape("depth", self.depth, (self.height, self.width), "<u2")
+        if not (math.isfinite(self.depth_scale) and self.depth_scale > 0):
+            raise ValueError(f"depth_scale {self.depth_scale} must be a positive number")
 
 
 class Hand(Message):
@@ -312,6 +322,12 @@ class Hand(Message):
         _check_shape("valid", self.valid, (NUM_LANDMARKS,), "|b1")
         if self.detected and self.landmarks_px is None:
             raise ValueError("a detected hand needs landmarks_px")
+        if self.landmarks_px is not None and not np.isfinite(self.landmarks_px.numpy()).all():
+            raise ValueError("landmarks_px must be finite")
+        if self.landmarks_m is not None:
+            known = self.valid.numpy() if self.valid is not None else np.ones(NUM_LANDMARKS, dtype=bool)
+            if not np.isfinite(self.landmarks_m.numpy()[known]).all():
+                raise ValueError("landmarks_m must be finite where valid")
 
 
 class Gesture(Message):
@@ -388,6 +404,7 @@ class ServiceStatus(Message):
     received: int = 0
     published: int = 0
     rejected: int = 0
+    errors: int = 0  # exceptions in the service's own handlers and loops (bugs, not bad input)
     last_error: str = ""
     details: dict[str, Any] = {}
 

@@ -142,6 +142,7 @@ class ServiceContext:
             received=c.received,
             published=c.published,
             rejected=c.rejected,
+            errors=c.errors,
             last_error=c.last_error,
             details=details,
         )

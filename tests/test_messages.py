@@ -91,6 +91,10 @@ def test_unknown_schema_version_is_a_typed_error():
         (Command, {"setpoint__forward": math.inf}, "finite"),
         (Command, {"source": "somebody"}, "source"),
         (Frame, {"width": 65}, "color"),
+        (Frame, {"depth_scale": math.nan}, "depth_scale"),
+        (Gesture, {"header__capture_time": math.inf}, "header times"),
+        (Gesture, {"header__stamps": {"capture": -1.0}}, "header times"),
+        (Hand, {"landmarks_px__data": np.full((21, 2), np.nan, np.float32).tobytes()}, "finite"),
     ],
 )
 def test_invalid_payloads_are_rejected_with_a_reason(cls, fields, match):
@@ -130,6 +134,7 @@ def test_setpoint_rejects_nan_at_construction():
 def test_json_view_summarises_big_arrays():
     frame = samples()[0]
     view = to_builtins(frame)
+    assert view["header"]["capture_time"] == frame.header.capture_time
     assert view["color"] == {"shape": [48, 64, 3], "dtype": "|u1", "bytes": 48 * 64 * 3}
     hand = to_builtins(samples()[2])
     assert len(hand["landmarks_px"]) == 21 and len(hand["landmarks_px"][0]) == 2
