@@ -57,6 +57,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "flightlink": ("services.flightlink.bench:main", "command published -> MAVLink written; setpoint rate and jitter"),
     "handpose": ("services.handpose.bench:main", "per-frame latency on the real videos, and our own overhead"),
     "arbiter": ("services.arbiter.bench:main", "gesture/hand in -> command out through the bus"),
+    "pilot": ("services.pilot.bench:main", "the virtual pilot's cost per frame"),
     "e2e": ("services.bench.e2e:main", "video frames -> all five services -> MAVLink: per stage and glass-to-MAVLink"),
     "soak": ("services.bench.soak:main", "the pipeline at 30 fps for minutes: memory growth and queues per service"),
 }

@@ -1,0 +1,5 @@
+import sys
+
+from services.pilot.main import main
+
+sys.exit(main())

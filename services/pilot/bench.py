@@ -1,0 +1,62 @@
+"""`omnirace bench pilot`: what one frame of the virtual pilot costs (it must stay far below the 33 ms of 30 fps).
+
+Prints the median and 99th percentile of `Pilot.step` while racing (steering, the inverted mapping, the hand
+model, projection and handpose's palm pose) and of the practice against the gesture classifier at start.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from common.messages import LinkState, Telemetry, encode, new_header
+from services.pilot.core import HandSynth, Pilot, Step
+from services.pilot.main import practise
+from services.pilot.track import load_track
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="omnirace bench pilot", description=__doc__)
+    p.add_argument("--frames", type=int, default=3000, help="frames to time [%(default)s]")
+    p.add_argument("--gesture-model", type=Path, default=None, help="gesture weights for the practice timing "
+                                                                     "[the gesture service's default]")
+    ns = p.parse_args(sys.argv[1:] if argv is None else argv)
+    synth = HandSynth()
+    pilot = Pilot(load_track("paper"), synth)
+    pilot.step_name = Step.RACING
+    pilot.arbiter_state, pilot.arbiter_speed = "CONTROL", 3
+    rng = np.random.default_rng(0)
+    step_s, encode_s = [], []
+    for i in range(ns.frames):
+        pos = [float(v) for v in rng.uniform(-5, 25, 3) * [1, 1, 0] + [0, 0, -2]]
+        pilot.on_telemetry(Telemetry(header=new_header("bench", i, float(i)), link=LinkState.CONNECTED,
+                                     has_position=True, airborne=True, armed=True, position_ned=pos,
+                                     attitude=[0.0, 0.0, float(rng.uniform(-3, 3))]), float(i))
+        t0 = time.perf_counter()
+        hand = pilot.step(float(i), i)
+        t1 = time.perf_counter()
+        encode(hand)
+        t2 = time.perf_counter()
+        step_s.append(t1 - t0)
+        encode_s.append(t2 - t1)
+    st, en = np.array(step_s) * 1e3, np.array(encode_s) * 1e3
+    sys.stdout.write(f"pilot step while racing: median {np.median(st):.3f} ms, p99 {np.percentile(st, 99):.3f} ms "
+                     f"({ns.frames} frames)\n")
+    sys.stdout.write(f"Hand encode: median {np.median(en):.3f} ms, p99 {np.percentile(en, 99):.3f} ms\n")
+    t0 = time.perf_counter()
+    conf = practise(HandSynth(), ns.gesture_model, pilot.mapping, logging.getLogger("omnirace.pilot.bench"))
+    if conf:
+        sys.stdout.write(f"practice against the gesture model: {time.perf_counter() - t0:.2f} s "
+                         f"(lowest confidence {min(conf.values()):.2f})\n")
+    else:
+        sys.stdout.write("practice not measured: no gesture model\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
