@@ -206,7 +206,6 @@ class Copter:
     start: float = 0.0
 
     def __post_init__(self) -> None:
-        p = self.params
         self.now = self.start
         self.mode = Mode.STABILIZE
         self.armed = False
@@ -232,11 +231,7 @@ class Copter:
         self._centred_since: float | None = None
         self._touchdown_at: float | None = None
         self._on_ground_since: float | None = self.now
-        self._landing_alt_target: float | None = None
         self._flight_s = 0.0
-        self._last_gcs_heartbeat = -math.inf
-        self._rc_last_pilot = [1500] * 8
-        del p
 
     # ---------------------------------------------------------------------------------------------------
     # state
@@ -348,7 +343,6 @@ class Copter:
         if mode is Mode.LAND and not self.landed:
             self.landed_state = Landed.LANDING
         self._centred_since = None
-        self._landing_alt_target = None
 
     def set_velocity(self, north: float, east: float, down: float, yaw_rate: float | None,
                      body: bool = False) -> bool:
@@ -462,8 +456,14 @@ class Copter:
                 if yr is None:
                     yr = self._auto_yaw(vt.north, vt.east)
                 return (vt.north, vt.east), vt.down, yr
-            if self.attitude_target is not None:
-                return None, 0.0, 0.0
+            at = self.attitude_target
+            if at is not None:
+                if now - at.time > p.guid_timeout_s:
+                    return None, 0.0, 0.0  # ArduCopter levels and holds the height after GUID_TIMEOUT
+                # thrust is a climb demand around 0.5 (hold); the yaw angle is approached at a bounded rate
+                climb = (at.thrust - 0.5) * 2 * p.pilot_speed_up
+                yaw_rate = max(-p.pilot_yaw_rate_max, min(p.pilot_yaw_rate_max, 2.0 * _wrap(at.yaw - self.yaw)))
+                return None, -climb, yaw_rate
             return (0.0, 0.0), 0.0, 0.0
         if mode is Mode.LAND:
             return (0.0, 0.0), p.land_speed, 0.0
@@ -562,10 +562,10 @@ class Copter:
         p = self.params
         if not self.armed:
             return
-        if self.mode in (Mode.LAND, Mode.RTL) and self.pos[2] >= 0.0 and self._on_ground_since is not None:
-            if now - self._on_ground_since >= p.land_disarm_s and now - self.armed_at > p.land_disarm_s:
-                self._disarm()
-                return
+        if (self.mode in (Mode.LAND, Mode.RTL) and self.pos[2] >= 0.0 and self._on_ground_since is not None
+                and now - self._on_ground_since >= p.land_disarm_s and now - self.armed_at > p.land_disarm_s):
+            self._disarm()
+            return
         if self.landed and self.takeoff_height is None and self._on_ground_since is not None:
             thr_low = rc[2] <= p.receiver[2] + 30 if self.mode not in (Mode.LOITER, Mode.POSHOLD, Mode.ALT_HOLD) \
                 else pilot_climb_rate(rc[2], p) <= 0

@@ -14,14 +14,15 @@ import os
 import select
 import socket
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-os.environ.setdefault("MAVLINK20", "1")
+os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported, or it speaks MAVLink 1
 
-from pymavlink import mavutil  # noqa: E402  (MAVLINK20 must be set before the import)
+from pymavlink import mavutil
 
-from services.sim.core import Copter, Landed, Result, Severity  # noqa: E402
+from services.sim.core import Copter, Landed, Result, Severity
 
 mavlink = mavutil.mavlink
 log = logging.getLogger("omnirace.sim.link")
@@ -143,12 +144,20 @@ class Udp:
 
     def __init__(self, kind: str, host: str, port: int):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        if kind == "udpin":
+        self.listening = kind == "udpin"
+        self.last_sender: tuple[str, int] | None = None
+        if self.listening:
             self.sock.bind((host, port))
             self.peer: tuple[str, int] | None = None
         else:
             self.sock.bind(("0.0.0.0" if host not in ("127.0.0.1", "localhost") else "127.0.0.1", 0))
             self.peer = (host, port)
+
+    def adopt_sender(self) -> None:
+        """Answer whoever sent the last datagram that held an accepted packet (not any sender: an injected,
+        rejected packet must not redirect the stream)."""
+        if self.listening and self.last_sender is not None:
+            self.peer = self.last_sender
 
     @property
     def connected(self) -> bool:
@@ -162,7 +171,7 @@ class Udp:
             data, addr = self.sock.recvfrom(MAX_DATAGRAM)
         except OSError:
             return b""
-        self.peer = addr
+        self.last_sender = addr
         return data
 
     def send(self, data: bytes) -> None:
@@ -197,6 +206,7 @@ class _Writer:
 
 @dataclass
 class LinkStats:
+    setpoints: int = 0  # SET_POSITION_TARGET / SET_ATTITUDE_TARGET / RC override packets obeyed
     received: int = 0
     sent: int = 0
     bad: int = 0
@@ -256,6 +266,8 @@ class SimEndpoint:
             self.mav.signing.allow_unsigned_callback = (
                 lambda _mav, msg_id: msg_id == mavlink.MAVLINK_MSG_ID_RADIO_STATUS)
         self.stats = LinkStats()
+        self.setpoint_intervals: deque[tuple[float, float]] = deque(maxlen=4000)
+        self._last_setpoint: float | None = None
         self.boot = time.monotonic()
         self.intervals: dict[int, float] = {}
         self._due: dict[int, float] = {}
@@ -280,10 +292,13 @@ class SimEndpoint:
         except mavlink.MAVError as e:
             self._bad(str(e))
             return
+        adopt = getattr(self.transport, "adopt_sender", None)
         for m in msgs:
             if m.get_type() == "BAD_DATA":
                 self._bad(getattr(m, "reason", "bad data"))
                 continue
+            if adopt is not None:
+                adopt()
             self.stats.received += 1
             try:
                 self.handle(m)
@@ -305,6 +320,25 @@ class SimEndpoint:
             return False
         return True
 
+    def _setpoint_arrived(self) -> None:
+        now = time.monotonic()
+        if self._last_setpoint is not None:
+            self.setpoint_intervals.append((now, now - self._last_setpoint))
+        self._last_setpoint = now
+        self.stats.setpoints += 1
+
+    def setpoint_summary(self, window_s: float = 10.0) -> dict[str, float]:
+        """Intervals between the set-point packets received over the last `window_s` (ms), and their rate."""
+        now = time.monotonic()
+        v = sorted(dt for t, dt in self.setpoint_intervals if now - t <= window_s)
+        if not v:
+            return {"n": 0}
+        mean = sum(v) / len(v)
+        std = math.sqrt(sum((x - mean) ** 2 for x in v) / len(v))
+        return {"n": len(v), "rate_hz": round(1.0 / mean, 2), "median_ms": round(v[len(v) // 2] * 1000, 2),
+                "p99_ms": round(v[min(len(v) - 1, int(0.99 * len(v)))] * 1000, 2), "max_ms": round(v[-1] * 1000, 2),
+                "std_ms": round(std * 1000, 2)}
+
     def handle(self, m: Any) -> None:
         kind = m.get_type()
         c = self.copter
@@ -317,9 +351,11 @@ class SimEndpoint:
                 c.set_mode(mavutil.mode_mapping_acm.get(m.custom_mode), m.custom_mode)
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
             if self._for_me(m):
+                self._setpoint_arrived()
                 self._position_target(m)
         elif kind == "SET_ATTITUDE_TARGET":
             if self._for_me(m):
+                self._setpoint_arrived()
                 roll, pitch, yaw = quaternion_to_euler(list(m.q))
                 c.set_attitude(roll, pitch, yaw, m.thrust)
         elif kind == "RC_CHANNELS_OVERRIDE":
@@ -328,6 +364,7 @@ class SimEndpoint:
             if m.get_srcSystem() != self.gcs_sysid:
                 self.stats.ignored_rc_from += 1  # ArduCopter takes overrides from MAV_GCS_SYSID only
                 return
+            self._setpoint_arrived()
             raw = [m.chan1_raw, m.chan2_raw, m.chan3_raw, m.chan4_raw, m.chan5_raw, m.chan6_raw, m.chan7_raw,
                    m.chan8_raw]
             c.override_rc([None if v == 65535 else v for v in raw])
@@ -358,8 +395,8 @@ class SimEndpoint:
         elif cmd == mavlink.MAV_CMD_DO_SEND_BANNER:
             self._banner()
             result = Result.ACCEPTED
+        self._flush_texts()  # like ArduPilot: the reason first, then the ACK
         self.mav.command_ack_send(cmd, _RESULT[result], 0, 0, m.get_srcSystem(), m.get_srcComponent())
-        self._flush_texts()
 
     def _set_interval(self, msg_id: int, interval_us: float) -> Result:
         if msg_id not in self._senders():

@@ -117,7 +117,11 @@ def setup(ctx: ServiceContext) -> None:
         c = copter
         return {"mavlink": cfg.mavlink, "client": transport.connected, "mode": c.mode.value, "armed": c.armed,
                 "landed_state": c.landed_state.value, "position_ned": [round(v, 3) for v in c.pos],
-                "has_position": c.has_position, "mavlink_stats": vars(endpoint.stats)}
+                "has_position": c.has_position,
+                "velocity_target": ([round(v, 3) for v in (c.velocity_target.north, c.velocity_target.east,
+                                                            c.velocity_target.down)]
+                                    if c.velocity_target is not None else None), "mavlink_stats": vars(endpoint.stats),
+                "setpoints_received": endpoint.setpoint_summary()}
 
     ctx.status_details(details)
     period = 1.0 / cfg.sim_rate_hz

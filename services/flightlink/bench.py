@@ -1,0 +1,192 @@
+"""`omnirace bench flightlink`: how fast a Command becomes MAVLink, and how steady the set-point stream is.
+
+Starts its own simulated ArduCopter and flightlink (separate processes, a private mesh and port), arms, takes
+off, then publishes set-point Commands at the arbiter's rate for a while and reports:
+- Command published -> MAVLink message written (flightlink's own measurement: from the Command header's send
+  stamp to the return of the write, wall clock on one machine): median / p99 / max;
+- the set-point stream flightlink writes and the simulated autopilot receives: rate and interval jitter.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+
+from common.bus import NODE_SLOTS, Bus, BusConfig, open_session, wait_for_peers
+from common.keys import Stream
+from common.messages import (
+    Action,
+    Command,
+    CommandSource,
+    LinkState,
+    ServiceStatus,
+    Setpoint,
+    Telemetry,
+    decode,
+    new_header,
+)
+
+
+def out(text: str) -> None:
+    sys.stdout.write(text + "\n")
+    sys.stdout.flush()
+
+
+def _free_ports(span: int) -> int:
+    for _ in range(100):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            base = s.getsockname()[1]
+        if base + span >= 65535:
+            continue
+        try:
+            socks = []
+            for p in range(base, base + span):
+                sk = socket.socket()
+                socks.append(sk)
+                sk.bind(("127.0.0.1", p))
+        except OSError:
+            continue
+        finally:
+            for sk in socks:
+                sk.close()
+        return base
+    raise RuntimeError("no free port range on loopback")
+
+
+@contextlib.contextmanager
+def _processes(args: argparse.Namespace, env: dict[str, str], mavlink_port: int) -> Iterator[list[subprocess.Popen]]:
+    link = f"tcp:127.0.0.1:{mavlink_port}"
+    procs = [
+        subprocess.Popen([sys.executable, "-m", "services.sim", "--mavlink", link, "--position-estimate-s", "0"],
+                         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL),
+        subprocess.Popen([sys.executable, "-m", "services.flightlink", "--link", link, "--control", args.control,
+                          "--land-after", "30"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL),
+    ]
+    try:
+        yield procs
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(5)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+class _Client:
+    def __init__(self, bus: Bus):
+        self.pub = bus.publisher(Stream.COMMAND)
+        self.tele: Telemetry | None = None
+        self.cond = threading.Condition()
+        self.seq = 0
+        bus.subscribe(Stream.TELEMETRY, self._on)
+
+    def _on(self, t: Telemetry) -> None:
+        with self.cond:
+            self.tele = t
+            self.cond.notify_all()
+
+    def until(self, what: str, pred, timeout: float) -> Telemetry:
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            while self.tele is None or not pred(self.tele):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise RuntimeError(f"timed out waiting for {what} (last telemetry: {self.tele})")
+                self.cond.wait(left)
+            return self.tele
+
+    def command(self, **kw) -> Command:
+        self.seq += 1
+        return Command(header=new_header("bench", self.seq), source=CommandSource.ARBITER, **kw)
+
+    def do(self, action: Action, command_id: int, timeout: float = 20.0, **kw) -> None:
+        cmd = self.command(action=action, command_id=command_id, **kw)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            self.pub.put(cmd)
+            with self.cond:
+                self.cond.wait(0.05)
+                t = self.tele
+            for o in t.outcomes if t else []:
+                if o.command_id == command_id and o.source is CommandSource.ARBITER:
+                    if not o.ok:
+                        raise RuntimeError(f"{action.value} refused: {o.message}")
+                    return
+        raise RuntimeError(f"no outcome for {action.value}")
+
+
+def _status(session, cfg: BusConfig, service: str) -> ServiceStatus:
+    for r in session.get(cfg.keys.status(service), timeout=3.0):
+        if r.ok is not None:
+            return decode(r.ok.payload.to_bytes(), ServiceStatus)
+    raise RuntimeError(f"no status from {service}")
+
+
+def run(args: argparse.Namespace) -> int:
+    port_base = _free_ports(len(NODE_SLOTS))
+    mavlink_port = _free_ports(1)
+    vehicle = f"bench{os.getpid()}"
+    cfg = BusConfig(vehicle=vehicle, port_base=port_base)
+    env = dict(os.environ, OMNIRACE_PORT_BASE=str(port_base), OMNIRACE_VEHICLE=vehicle, OMNIRACE_LOG_LEVEL="WARNING")
+    with _processes(args, env, mavlink_port), open_session(cfg, None) as session:
+        wait_for_peers(session, 10.0)
+        client = _Client(Bus(session, cfg))
+        client.until("the autopilot link", lambda t: t.link is LinkState.CONNECTED and t.has_position, 30)
+        client.do(Action.ARM, 1)
+        client.do(Action.TAKEOFF, 2, height=1.0)
+        client.until("flying", lambda t: t.airborne, 10)
+        out(f"flightlink bench: control={args.control}, {args.rate:.0f} Hz Commands for {args.seconds:.0f} s "
+            f"(own sim + flightlink processes, loopback)")
+        period = 1.0 / args.rate
+        next_t = time.monotonic()
+        end = next_t + args.seconds
+        sent = 0
+        while time.monotonic() < end:
+            # a small alternating demand keeps every Command a fresh set-point
+            client.pub.put(client.command(setpoint=Setpoint(forward=0.2 if sent % 2 else 0.1)))
+            sent += 1
+            next_t += period
+            time.sleep(max(0.0, next_t - time.monotonic()))
+        fl = _status(session, cfg, "flightlink").details
+        sim = _status(session, cfg, "sim").details
+    lat = fl.get("cmd_to_mavlink_ms", {})
+    wr = fl.get("setpoint_interval_ms", {})
+    rx = sim.get("setpoints_received", {})
+    out(f"  Commands published: {sent}; figures over the last 10 s of the stream")
+    out(f"  Command published -> MAVLink written: median {lat.get('median', float('nan')):.3f} ms, "
+        f"p99 {lat.get('p99', float('nan')):.3f} ms, max {lat.get('max', float('nan')):.3f} ms (n={lat.get('n', 0)})")
+    out(f"  set-points written by flightlink: {wr.get('rate_hz', float('nan')):.2f} Hz, interval median "
+        f"{wr.get('median', float('nan')):.2f} ms, p99 {wr.get('p99', float('nan')):.2f} ms, "
+        f"jitter (std) {wr.get('std', float('nan')):.2f} ms")
+    out(f"  set-points received by the autopilot: {rx.get('rate_hz', float('nan')):.2f} Hz, interval median "
+        f"{rx.get('median_ms', float('nan')):.2f} ms, p99 {rx.get('p99_ms', float('nan')):.2f} ms, "
+        f"jitter (std) {rx.get('std_ms', float('nan')):.2f} ms")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="omnirace bench flightlink", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--seconds", type=float, default=12.0,
+                   help="how long to stream set-points (default 12; figures cover the last 10 s)")
+    p.add_argument("--rate", type=float, default=20.0, help="Command rate, Hz (default 20, like the arbiter)")
+    p.add_argument("--control", choices=["velocity", "rc", "attitude"], default="velocity",
+                   help="flightlink's output (default velocity)")
+    args = p.parse_args(argv)
+    if not (10 <= args.seconds <= 600 and 1 <= args.rate <= 200):
+        p.exit(2, "omnirace bench flightlink: --seconds must be in [10, 600] and --rate in [1, 200]\n")
+    try:
+        return run(args)
+    except RuntimeError as e:
+        sys.stderr.write(f"omnirace bench flightlink: {e}\n")
+        return 1

@@ -1,0 +1,342 @@
+"""flightlink's MAVLink side: one pymavlink connection, kept alive and reconnected, as an `Autopilot`.
+
+A reader thread owns all receiving; any thread may send (one lock). The vehicle's state is kept in a
+`VehicleState` that the reader updates and others copy.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import logging
+import math
+import os
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported, or it speaks MAVLink 1
+
+from pymavlink import mavutil
+
+from common.messages import LinkState
+from services.flightlink.core import Ack, Cmd, VehicleState, link_state
+from services.sim.link import signing_secret
+
+mavlink = mavutil.mavlink
+log = logging.getLogger("omnirace.flightlink.mavlink")
+
+MODE_NUMBERS = {name: num for num, name in mavutil.mode_mapping_acm.items()}
+_CMD = {c: getattr(mavlink, f"MAV_CMD_{c.value}") for c in Cmd}
+_CMD_BY_NUMBER = {v: k for k, v in _CMD.items()}
+_ACK = {getattr(mavlink, f"MAV_RESULT_{a.value}"): a for a in Ack}
+_LANDED = {getattr(mavlink, f"MAV_LANDED_STATE_{n}"): n for n in ("ON_GROUND", "IN_AIR", "TAKEOFF", "LANDING")}
+# the streams flightlink asks for (ARCHITECTURE §7: nothing is sent by default)
+STREAMS_HZ = {
+    mavlink.MAVLINK_MSG_ID_HEARTBEAT: 10.0,  # mode and armed flag; ArduPilot honours this for HEARTBEAT too
+    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 20.0,
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 10.0,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE: 20.0,
+    mavlink.MAVLINK_MSG_ID_SYS_STATUS: 2.0,
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 10.0,
+    mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 2.0,
+}
+POSITION_FRESH_S = 2.0
+
+
+def split_link(link: str) -> tuple[str, dict[str, Any]]:
+    """pymavlink's device string and options: a serial "/dev/ttyACM0,921600" carries its baud after a comma."""
+    if link.startswith("tcp:"):
+        return link, {"autoreconnect": False, "retries": 0}  # we reconnect ourselves, without pymavlink's sleeps
+    if link.startswith(("udp:", "udpin:", "udpout:", "udpbcast:", "tcpin:")):
+        return link, {}
+    device, sep, baud = link.rpartition(",")
+    if sep and baud.isdigit():
+        return device, {"baud": int(baud)}
+    return link, {}
+
+
+class MavlinkAutopilot:
+    """The connection to one autopilot. `start()` runs the reader; call `close()` to stop."""
+
+    def __init__(self, link: str, *, source_system: int = 255, source_component: int = mavlink.MAV_COMP_ID_MISSIONPLANNER,
+                 target_system: int = 0, link_timeout_s: float = 3.0, signing_key: str = "",
+                 forward: str = "", on_connected: Callable[[], None] | None = None):
+        self.link = link
+        self.source_system = source_system
+        self.source_component = source_component
+        self.target_system = target_system  # 0: the first autopilot heard
+        self.link_timeout_s = link_timeout_s
+        self.signing_key = signing_key
+        self.forward_spec = forward
+        self.on_connected = on_connected
+        self.conn: Any = None
+        self.forward: Any = None
+        self.state = VehicleState()
+        self._lock = threading.Lock()  # state
+        self._send_lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
+        self._acks: dict[Cmd, tuple[float, Ack]] = {}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.counters = {"connects": 0, "received": 0, "sent": 0, "ignored_other_system": 0, "bad": 0,
+                         "forwarded": 0}
+        self._open_failures = 0
+        self.on_write: Callable[[str], None] | None = None  # called after each set-point write (for metrics)
+
+    # --- connection
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="mavlink-reader", daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+        self._close_conn()
+        if self.forward is not None:
+            with contextlib.suppress(Exception):
+                self.forward.close()
+
+    def _open(self) -> bool:
+        device, kwargs = split_link(self.link)
+        try:
+            conn = mavutil.mavlink_connection(device, source_system=self.source_system,
+                                              source_component=self.source_component, use_native=False, **kwargs)
+        except Exception as e:
+            self._open_failures += 1
+            if self._open_failures in (1, 10) or self._open_failures % 120 == 0:
+                log.warning("cannot open %s (%d tries so far, retrying every 0.5 s): %s", self.link,
+                            self._open_failures, e)
+            return False
+        self._open_failures = 0
+        if self.link.startswith("tcp:"):
+            # make a closed TCP session an exception here instead of pymavlink's print-and-spin
+            def dropped() -> None:
+                raise ConnectionError("TCP connection closed by the autopilot")
+
+            conn.handle_eof = dropped
+            conn.handle_disconnect = dropped
+        if self.signing_key:
+            conn.setup_signing(signing_secret(self.signing_key), sign_outgoing=True, link_id=1)
+        conn.mav.robust_parsing = True
+        self.conn = conn
+        self.counters["connects"] += 1
+        log.info("opened %s", self.link)
+        if self.forward_spec and self.forward is None:
+            try:
+                self.forward = mavutil.mavlink_connection(self.forward_spec, source_system=self.source_system,
+                                                          input=False, use_native=False)
+            except Exception as e:
+                log.warning("cannot open ground-station forwarding %s: %s", self.forward_spec, e)
+        return True
+
+    def _close_conn(self) -> None:
+        conn, self.conn = self.conn, None
+        if conn is not None:
+            with contextlib.suppress(Exception):
+                conn.close()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self._update_link(time.monotonic())
+            if self.conn is None and not self._open():
+                self._stop.wait(0.5)
+                continue
+            try:
+                msg = self.conn.recv_match(blocking=True, timeout=0.1)
+            except Exception as e:  # the link dropped (EOF, reset, serial unplugged)
+                log.warning("link error on %s: %s", self.link, e)
+                self._close_conn()
+                continue
+            if msg is not None:
+                self._handle(msg, time.monotonic())
+            self._forward_from_gcs()
+
+    def _update_link(self, now: float) -> None:
+        ls = link_state(self.state, now, self.link_timeout_s)
+        with self._cond:
+            if ls is not self.state.link:
+                (log.info if ls is LinkState.CONNECTED else log.warning)("link %s", ls.value)
+                self.state.link = ls
+                self._cond.notify_all()
+        if ls is LinkState.LOST and self.link.startswith("tcp:") and self.conn is not None \
+                and now - self.state.last_heartbeat > 2 * self.link_timeout_s:
+            # a TCP session that went silent without closing (a hung SITL): start a new one
+            self._close_conn()
+
+    def _forward_from_gcs(self) -> None:
+        if self.forward is None or self.conn is None:
+            return
+        try:
+            m = self.forward.recv_msg()
+        except Exception:
+            return
+        if m is not None and m.get_type() != "BAD_DATA":
+            with self._send_lock:
+                self.conn.write(m.get_msgbuf())
+
+    # --- receive
+    def _handle(self, m: Any, now: float) -> None:
+        kind = m.get_type()
+        if kind == "BAD_DATA":
+            self.counters["bad"] += 1
+            return
+        src = m.get_srcSystem()
+        if kind == "HEARTBEAT" and self.target_system == 0 and m.autopilot != mavlink.MAV_AUTOPILOT_INVALID \
+                and m.type != mavlink.MAV_TYPE_GCS:
+            self.target_system = src
+            log.info("autopilot is system %d", src)
+        if src != self.target_system:
+            self.counters["ignored_other_system"] += 1
+            return
+        self.counters["received"] += 1
+        if self.forward is not None:
+            with contextlib.suppress(Exception):
+                self.forward.write(m.get_msgbuf())
+                self.counters["forwarded"] += 1
+        with self._cond:
+            s = self.state
+            if kind == "HEARTBEAT":
+                if m.get_srcComponent() != mavlink.MAV_COMP_ID_AUTOPILOT1:
+                    return
+                first = s.last_heartbeat == -math.inf or now - s.last_heartbeat > self.link_timeout_s
+                s.last_heartbeat = now
+                s.system_id = src
+                s.armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+                s.mode_number = m.custom_mode
+                s.mode = mavutil.mode_mapping_acm.get(m.custom_mode, f"MODE_{m.custom_mode}")
+                s.link = LinkState.CONNECTED
+                if first:
+                    threading.Thread(target=self._on_first_heartbeat, daemon=True).start()
+            elif kind == "LOCAL_POSITION_NED":
+                s.position_ned = [m.x, m.y, m.z]
+                s.velocity_ned = [m.vx, m.vy, m.vz]
+                s.last_position = now
+                s.has_position = True
+            elif kind == "GLOBAL_POSITION_INT":
+                s.relative_alt = m.relative_alt / 1000.0
+                if now - s.last_position > POSITION_FRESH_S:
+                    s.velocity_ned = [m.vx / 100.0, m.vy / 100.0, m.vz / 100.0]
+            elif kind == "ATTITUDE":
+                s.attitude = [m.roll, m.pitch, m.yaw]
+            elif kind == "SYS_STATUS":
+                s.battery_voltage = m.voltage_battery / 1000.0 if m.voltage_battery != 65535 else 0.0
+                s.battery_remaining = m.battery_remaining
+            elif kind == "EXTENDED_SYS_STATE":
+                s.landed_state = _LANDED.get(m.landed_state, "")
+            elif kind == "EKF_STATUS_REPORT":
+                good = bool(m.flags & mavlink.EKF_POS_HORIZ_ABS) and not m.flags & mavlink.EKF_CONST_POS_MODE
+                s.has_position = good or now - s.last_position <= POSITION_FRESH_S
+            elif kind == "STATUSTEXT":
+                text = m.text if isinstance(m.text, str) else bytes(m.text).decode(errors="replace")
+                text = text.rstrip("\x00")
+                s.status_text = text
+                s.texts.append((now, text))
+                log.info("autopilot: %s", text)
+            elif kind == "COMMAND_ACK":
+                if m.target_system not in (0, self.source_system):
+                    return
+                cmd = _CMD_BY_NUMBER.get(m.command)
+                ack = _ACK.get(m.result)
+                if cmd is not None and ack is not None:
+                    self._acks[cmd] = (now, ack)
+            if now - s.last_position > POSITION_FRESH_S and kind == "LOCAL_POSITION_NED":
+                s.has_position = False
+            self._cond.notify_all()
+
+    def _on_first_heartbeat(self) -> None:
+        """A new link (or the autopilot came back): ask for the streams, which ArduPilot does not send unasked."""
+        for msg_id, hz in STREAMS_HZ.items():
+            self.send_command_number(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / hz, 0, 0, 0, 0, 0))
+        if self.on_connected is not None:
+            self.on_connected()
+
+    # --- send
+    def _write(self, fn: Callable[[Any], None], what: str = "") -> bool:
+        with self._send_lock:
+            conn = self.conn
+            if conn is None:
+                return False
+            try:
+                fn(conn.mav)
+            except Exception as e:
+                log.debug("send failed: %s", e)
+                return False
+            self.counters["sent"] += 1
+        if what and self.on_write is not None:
+            self.on_write(what)
+        return True
+
+    def target(self) -> int:
+        return self.target_system or 1
+
+    def send_heartbeat(self) -> None:
+        self._write(lambda mav: mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                   mavlink.MAV_STATE_ACTIVE))
+
+    def send_command_number(self, number: int, params: tuple[float, ...]) -> float:
+        sent = time.monotonic()
+        self._write(lambda mav: mav.command_long_send(self.target(), mavlink.MAV_COMP_ID_AUTOPILOT1, number, 0,
+                                                      *params))
+        return sent
+
+    def send_velocity(self, forward: float, right: float, down: float, yaw_rate: float) -> bool:
+        mask = (mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
+                | mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE
+                | mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+                | mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE)
+        return self._write(lambda mav: mav.set_position_target_local_ned_send(
+            0, self.target(), mavlink.MAV_COMP_ID_AUTOPILOT1, mavlink.MAV_FRAME_BODY_OFFSET_NED, mask,
+            0, 0, 0, forward, right, down, 0, 0, 0, 0, yaw_rate), "velocity")
+
+    def send_rc(self, roll: int, pitch: int, throttle: int, yaw: int) -> bool:
+        ignore = 65535  # UINT16_MAX: leave this channel as it is
+        return self._write(lambda mav: mav.rc_channels_override_send(
+            self.target(), mavlink.MAV_COMP_ID_AUTOPILOT1, roll, pitch, throttle, yaw, ignore, ignore, ignore,
+            ignore), "rc")
+
+    def release_rc(self) -> bool:
+        return self._write(lambda mav: mav.rc_channels_override_send(
+            self.target(), mavlink.MAV_COMP_ID_AUTOPILOT1, 0, 0, 0, 0, 0, 0, 0, 0))
+
+    def send_attitude(self, q: list[float], thrust: float) -> bool:
+        mask = (mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+                | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+                | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
+        return self._write(lambda mav: mav.set_attitude_target_send(
+            0, self.target(), mavlink.MAV_COMP_ID_AUTOPILOT1, mask, q, 0, 0, 0, thrust), "attitude")
+
+    # --- Autopilot protocol
+    def send_command(self, cmd: Cmd, params: tuple[float, ...]) -> float:
+        return self.send_command_number(_CMD[cmd], params)
+
+    def mode_number(self, name: str) -> int | None:
+        return MODE_NUMBERS.get(name)
+
+    def wait_ack(self, cmd: Cmd, sent_at: float, timeout: float) -> Ack | None:
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                got = self._acks.get(cmd)
+                if got is not None and got[0] >= sent_at:
+                    return got[1]
+                left = deadline - time.monotonic()
+                if left <= 0 or self._stop.is_set():
+                    return None
+                self._cond.wait(left)
+
+    def wait_until(self, predicate: Callable[[VehicleState], bool], timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while not predicate(self.state):
+                left = deadline - time.monotonic()
+                if left <= 0 or self._stop.is_set():
+                    return False
+                self._cond.wait(left)
+            return True
+
+    def snapshot(self) -> VehicleState:
+        with self._lock:
+            return copy.deepcopy(self.state)

@@ -1,0 +1,226 @@
+"""flightlink's pure core: source selection, once-only actions, silence rules, limits, stick mapping, and the
+action procedures against the simulated copter's core (in process, no MAVLink)."""
+
+from __future__ import annotations
+
+import math
+
+from common.messages import Action, Command, CommandSource, Setpoint
+from services.flightlink import core
+from services.flightlink.core import Ack, Cmd, Gate, Limits, Silence, VehicleState
+from services.sim.core import Copter, CopterParams, Result, stick_fraction
+
+ARB, CON = CommandSource.ARBITER, CommandSource.CONSOLE
+
+
+def cmd(source: CommandSource, action: Action = Action.NONE, command_id: int = 0, **sp: float) -> Command:
+    return Command(source=source, action=action, command_id=command_id, setpoint=Setpoint(**sp))
+
+
+def test_discrete_action_runs_once_per_source_and_id() -> None:
+    g = Gate()
+    assert g.on_command(cmd(ARB, Action.ARM, 7), 0.0).execute is not None
+    for i in range(1, 40):  # repeated at 20 Hz
+        assert g.on_command(cmd(ARB, Action.ARM, 7), i * 0.05).execute is None
+    assert g.on_command(cmd(ARB, Action.TAKEOFF, 8), 2.0).execute is not None
+    # the same id from another source is another action
+    assert g.on_command(cmd(CON, Action.LAND, 8), 2.1).execute is not None
+
+
+def test_console_wins_over_the_arbiter_while_it_speaks_and_shortly_after() -> None:
+    g = Gate(console_hold_s=3.0)
+    g.on_command(cmd(ARB, forward=1.0), 0.0)
+    assert g.following is ARB and g.setpoint(0.01).forward == 1.0
+    g.on_command(cmd(CON, Action.HOVER, 1), 0.05)
+    assert g.following is CON
+    d = g.on_command(cmd(ARB, Action.TAKEOFF, 9, forward=1.0), 0.1)
+    assert d.execute is None and "following console" in d.ignored
+    assert g.setpoint(0.12).is_zero()  # the console's hover, not the arbiter's 1 m/s
+    for i in range(60):  # the arbiter keeps streaming; the console went quiet at 0.05
+        g.on_command(cmd(ARB, forward=1.0), 0.15 + i * 0.05)
+    assert g.following is ARB  # 3 s after the console's last message
+    assert g.setpoint(3.2).forward == 1.0
+
+
+def test_silence_hovers_then_lands_once_when_airborne() -> None:
+    g = Gate(hover_after_s=0.3, land_after_s=5.0)
+    g.on_command(cmd(ARB, forward=2.0), 0.0)
+    assert g.setpoint(0.2).forward == 2.0 and g.check_silence(0.2, True) is Silence.NONE
+    assert g.setpoint(0.31).is_zero() and g.check_silence(0.31, True) is Silence.HOVER
+    assert g.check_silence(5.01, True) is Silence.LAND
+    assert g.check_silence(5.1, True) is Silence.HOVER  # LAND is decided once
+    g.on_command(cmd(ARB), 6.0)
+    assert g.check_silence(11.1, False) is Silence.HOVER  # on the ground: nothing to land
+    g.on_command(cmd(ARB), 12.0)
+    assert g.check_silence(17.1, True) is Silence.LAND  # a new command re-arms the rule
+
+
+def test_limits_clamp_keeping_the_direction() -> None:
+    lim = Limits(horizontal=2.0, vertical=0.5, yaw_rate=0.3)
+    sp = core.clamp_setpoint(Setpoint(forward=3.0, right=4.0, down=-2.0, yaw_rate=-1.0), lim)
+    assert math.isclose(math.hypot(sp.forward, sp.right), 2.0) and math.isclose(sp.forward / sp.right, 0.75)
+    assert sp.down == -0.5 and sp.yaw_rate == -0.3
+    g = Gate(limits=lim)
+    g.on_command(cmd(ARB, forward=10.0), 0.0)
+    assert g.setpoint(0.0).forward == 2.0
+
+
+def test_rc_mapping_is_what_the_copter_reads_back() -> None:
+    """setpoint -> PWM must invert ArduCopter's stick -> speed (same deadzones and full-stick figures)."""
+    m = core.RcMap()
+    sp = Setpoint(forward=1.5, right=-0.8, down=-0.6, yaw_rate=0.7)
+    roll, pitch, thr, yaw = core.setpoint_to_rc(sp, m)
+    p = CopterParams()
+    assert pitch < 1500 and roll < 1500 and thr > 1500 and yaw > 1500
+    assert math.isclose(-stick_fraction(pitch, p.stick_dz_us) * m.full_stick_speed, 1.5, abs_tol=0.03)
+    assert math.isclose(stick_fraction(roll, p.stick_dz_us) * m.full_stick_speed, -0.8, abs_tol=0.03)
+    assert math.isclose(stick_fraction(thr, p.thr_dz_us) * p.pilot_speed_up, 0.6, abs_tol=0.01)
+    assert math.isclose(stick_fraction(yaw, p.yaw_dz_us) * p.pilot_yaw_rate_max, 0.7, abs_tol=0.01)
+    assert core.setpoint_to_rc(Setpoint()) == (1500, 1500, 1500, 1500)
+
+
+def test_attitude_demand_quaternion_round_trip() -> None:
+    from services.sim.link import quaternion_to_euler
+
+    a = core.setpoint_to_attitude(Setpoint(forward=1.0, right=-0.5, down=0.5, yaw_rate=0.4), 1.0, Limits())
+    r, p, y = quaternion_to_euler(a.quaternion())
+    assert math.isclose(r, a.roll, abs_tol=1e-9) and math.isclose(p, a.pitch, abs_tol=1e-9)
+    assert math.isclose(y, a.yaw, abs_tol=1e-9) and a.pitch < 0 and a.roll < 0 and a.thrust < 0.5
+    big = core.setpoint_to_attitude(Setpoint(forward=50.0), 0.0, Limits(angle=math.radians(15)))
+    assert math.isclose(big.pitch, -math.radians(15))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Action procedures against the simulated copter's core
+
+
+class CoreAutopilot:
+    """An `Autopilot` whose vehicle is the sim core, stepped on a fake clock while the procedure waits."""
+
+    MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "POSHOLD": 16}
+
+    def __init__(self, copter: Copter, drop_acks: int = 0):
+        self.c = copter
+        self.t = copter.now
+        self.drop_acks = drop_acks
+        self.acks: dict[Cmd, tuple[float, Ack]] = {}
+        self.sent: list[Cmd] = []
+        self.texts: list[tuple[float, str]] = []
+
+    def _advance(self, dt: float) -> None:
+        end = self.t + dt
+        while self.t < end - 1e-9:
+            self.t = min(end, self.t + 0.02)
+            self.c.step(self.t)
+        self.texts += [(self.t, s.text) for s in self.c.drain_texts()]
+
+    def send_command(self, cmd_: Cmd, params: tuple[float, ...]) -> float:
+        self.sent.append(cmd_)
+        if cmd_ is Cmd.ARM_DISARM:
+            r = self.c.arm() if params[0] else self.c.disarm()
+        elif cmd_ is Cmd.TAKEOFF:
+            r = self.c.takeoff(params[6])
+        else:
+            number = int(params[1])
+            r = self.c.set_mode({v: k for k, v in self.MODES.items()}.get(number), number)
+        self.texts += [(self.t, s.text) for s in self.c.drain_texts()]
+        if self.drop_acks > 0:
+            self.drop_acks -= 1
+        else:
+            self.acks[cmd_] = (self.t, Ack(r.value))
+        return self.t
+
+    def mode_number(self, name: str) -> int | None:
+        return self.MODES.get(name)
+
+    def wait_ack(self, cmd_: Cmd, sent_at: float, timeout: float) -> Ack | None:
+        self._advance(0.01)
+        got = self.acks.get(cmd_)
+        if got and got[0] >= sent_at:
+            return got[1]
+        self._advance(timeout)
+        return None
+
+    def wait_until(self, predicate, timeout: float) -> bool:
+        end = self.t + timeout
+        while self.t < end:
+            if predicate(self.snapshot()):
+                return True
+            self._advance(0.05)
+        return predicate(self.snapshot())
+
+    def snapshot(self) -> VehicleState:
+        c = self.c
+        s = VehicleState(armed=c.armed, mode=c.mode.value, landed_state=c.landed_state.value,
+                         relative_alt=c.altitude, last_heartbeat=self.t)
+        s.texts.extend(self.texts)
+        return s
+
+
+def test_arm_refused_with_the_autopilots_reason_then_takeoff() -> None:
+    copter = Copter(position_estimate_after_s=2.0)
+    ap = CoreAutopilot(copter)
+    cfg = core.ActionConfig()
+    ok, msg = core.arm(ap, cfg)
+    assert not ok and msg == "arm refused: Need Position Estimate"
+    assert copter.mode.value == "GUIDED"  # it switched to GUIDED first
+    ok, msg = core.takeoff(ap, cfg, 1.0, Limits())
+    assert not ok and "not armed" in msg and Cmd.TAKEOFF not in ap.sent  # never arms by itself
+    ap._advance(2.0)
+    assert core.arm(ap, cfg) == (True, "armed in GUIDED")
+    ok, msg = core.takeoff(ap, cfg, 1.0, Limits())
+    assert ok and copter.altitude >= 0.9, msg
+    ok, msg = core.disarm(ap, cfg)
+    assert not ok and "flying" in msg and copter.armed
+    assert core.takeoff(ap, cfg, 1.0, Limits())[1] == "takeoff refused: already flying"
+    assert core.land(ap, cfg) == (True, "landing")
+    assert ap.wait_until(lambda s: not s.armed, 10.0)
+
+
+def test_lost_acks_are_retried_where_harmless_and_reported() -> None:
+    ap = CoreAutopilot(Copter(), drop_acks=1)
+    ok, msg = core.set_mode(ap, core.ActionConfig(), "LOITER")
+    assert ok and ap.sent.count(Cmd.SET_MODE) == 2
+    ap = CoreAutopilot(Copter(), drop_acks=99)
+    ok, msg = core.set_mode(ap, core.ActionConfig(retries=2), "ALT_HOLD")
+    assert not ok and "no COMMAND_ACK" in msg and ap.sent.count(Cmd.SET_MODE) == 3
+    ok, msg = core.set_mode(CoreAutopilot(Copter()), core.ActionConfig(), "WARP")
+    assert not ok and "no such ArduCopter mode" in msg
+
+
+def test_unknown_mode_number_is_refused_with_the_autopilots_text() -> None:
+    ap = CoreAutopilot(Copter())
+    ap.MODES = {**CoreAutopilot.MODES, "POSITION": 8}  # a name pymavlink knows but ArduCopter 4.7 does not fly
+    ok, msg = core.set_mode(ap, core.ActionConfig(), "POSITION")
+    assert not ok and msg == "mode POSITION refused: No such mode 8"
+
+
+def test_stats_summary_and_rate() -> None:
+    r = core.RateMeter()
+    for i in range(101):
+        r.tick(i * 0.05)
+    s = r.summary(now=5.0)
+    assert s["n"] == 100 and math.isclose(s["rate_hz"], 20.0) and s["std"] < 1e-6
+    assert r.summary(now=14.02)["n"] == 20  # only the last 10 s count
+    assert Result.ACCEPTED.value == Ack.ACCEPTED.value  # the two vocabularies agree on MAV_RESULT names
+
+
+def test_link_strings_as_pymavlink_takes_them() -> None:
+    from services.flightlink.mavlink_io import split_link
+
+    assert split_link("/dev/ttyACM0,921600") == ("/dev/ttyACM0", {"baud": 921600})
+    assert split_link("/dev/serial/by-id/usb-ArduPilot") == ("/dev/serial/by-id/usb-ArduPilot", {})
+    assert split_link("udpin:0.0.0.0:14550") == ("udpin:0.0.0.0:14550", {})
+    device, opts = split_link("tcp:127.0.0.1:5760")
+    assert device == "tcp:127.0.0.1:5760" and opts["retries"] == 0
+
+
+def test_a_gone_source_hovers_at_once_but_lands_on_the_usual_timer() -> None:
+    g = Gate(hover_after_s=0.3, land_after_s=4.0)
+    g.on_command(cmd(ARB, forward=1.0), 0.0)
+    assert g.source_gone(ARB)
+    assert g.setpoint(0.01).is_zero()  # not 0.3 s later
+    assert g.check_silence(3.9, True) is Silence.HOVER and g.check_silence(4.01, True) is Silence.LAND
+    g.on_command(cmd(ARB, forward=1.0), 5.0)  # restarted: its new commands count again
+    assert g.setpoint(5.01).forward == 1.0
+    assert not g.source_gone(CON)
