@@ -5,6 +5,7 @@ No zenoh, cv2 or torch here: torch only trains (services.gesture.train); inferen
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -127,9 +128,36 @@ class Classifier:
 
     def predict(self, landmarks_px: np.ndarray, handedness: Handedness | str = Handedness.UNKNOWN,
                 threshold: float = 0.0) -> Prediction:
-        """The label of one hand; below `threshold` confidence it is `none` (the probabilities stay as they are)."""
-        p = self.probabilities(features(landmarks_px, handedness))
-        return self._decide(p, threshold)
+        """The label of one hand; below `threshold` confidence it is `none` (the probabilities stay as they are).
+
+        The same arithmetic as `features` + `probabilities`, without their batch bookkeeping: one hand per
+        frame is the service's case and it has a budget of tens of microseconds.
+        """
+        p = np.asarray(landmarks_px, dtype=np.float32)
+        if p.shape != (NUM_LANDMARKS, 2):
+            raise ValueError(f"landmarks must be (21, 2), got {p.shape}")
+        rel = p - p[0]
+        if handedness == Handedness.LEFT:
+            rel[:, 0] *= -1.0
+        scale = math.sqrt(float((rel * rel).sum(axis=1).max()))
+        h = rel.reshape(NUM_FEATURES)
+        if scale > 1e-9:
+            h = h * np.float32(1.0 / scale)
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            h = h @ w
+            h += b
+            if i < last:
+                np.maximum(h, 0.0, out=h)
+        logits = h.tolist()
+        top = max(logits)
+        e = [math.exp(v - top) for v in logits]
+        total = sum(e)
+        probs = [v / total for v in e]  # each <= 1 exactly: e_i <= total
+        best = probs.index(max(probs))
+        conf = probs[best]
+        label = self.labels[best] if conf >= threshold else GestureLabel.NONE
+        return Prediction(label, conf, dict(zip(self.labels, probs, strict=True)))
 
     def predict_batch(self, landmarks_px: np.ndarray, handedness: Handedness | str | np.ndarray = Handedness.UNKNOWN,
                       threshold: float = 0.0) -> list[GestureLabel]:
@@ -143,10 +171,10 @@ class Classifier:
 
     def _decide(self, p: np.ndarray, threshold: float) -> Prediction:
         best = int(p.argmax())
-        conf = float(p[best])
+        values = [min(1.0, max(0.0, v)) for v in p.tolist()]
+        conf = values[best]
         label = self.labels[best] if conf >= threshold else GestureLabel.NONE
-        probs = {lab: float(min(1.0, max(0.0, v))) for lab, v in zip(self.labels, p, strict=True)}
-        return Prediction(label, float(min(1.0, max(0.0, conf))), probs)
+        return Prediction(label, conf, dict(zip(self.labels, values, strict=True)))
 
 
 class GestureCore:

@@ -40,7 +40,7 @@ class NoneShape(enum.StrEnum):
     MIDDLE = "middle"  # middle finger only
     HALF_CLOSED = "half_closed"
     RELAXED = "relaxed"  # fingers loosely curled, more towards the pinky
-    THUMB_DOWN = "thumb_down"  # "dislike", and a thumb held sideways
+    THUMB_DOWN = "thumb_down"  # "dislike", or the thumb held sideways
     OTHER = "other"  # any other combination of extended and curled fingers
 
 
@@ -57,7 +57,7 @@ FINGER_JOINTS = {
 
 # Average adult proportions in metres (MediaPipe's joint placement: the "wrist" is the wrist crease, the
 # thumb CMC sits low at the base of the thenar eminence).
-_MCP_BASE = np.array([[0.024, 0.090, 0.000], [0.004, 0.095, 0.000], [-0.014, 0.089, 0.002], [-0.029, 0.079, 0.005]])
+_MCP_BASE = np.array([[0.027, 0.090, 0.000], [0.006, 0.095, 0.000], [-0.013, 0.089, 0.002], [-0.031, 0.079, 0.005]])
 _PHALANX = np.array([[0.040, 0.024, 0.020], [0.045, 0.028, 0.021], [0.042, 0.027, 0.021], [0.033, 0.019, 0.018]])
 _THUMB_CMC = np.array([0.030, 0.020, 0.006])
 _THUMB_BONES = np.array([0.039, 0.032, 0.026])
@@ -119,7 +119,8 @@ class Articulation:
 
     fingers: (N, 4, 4) = MCP flexion, PIP flexion, DIP flexion, spread (towards the thumb positive).
     thumb:   (N, 4)    = metacarpal radial angle, metacarpal palmar angle, MCP flexion, IP flexion.
-    thumb_target: (N, 3) hand-frame point the thumb tip reaches for, used where `thumb_ik` is true.
+    Where `thumb_target_finger` >= 0 the thumb's last two bones instead reach for a point on that finger (two-bone
+    IK): how the okay ring closes and how a tucked thumb rests on the curled fingers.
     """
 
     fingers: np.ndarray
@@ -245,14 +246,14 @@ def _finger_state(rng: np.random.Generator, n: int, state: str) -> np.ndarray:
         m, p = _u(rng, -12, 18, n), _u(rng, 0, 18, n)
         d = p * rng.uniform(0.3, 0.9, n) + _u(rng, -3, 6, n)
     elif state == "fold":
-        m, p = _u(rng, 55, 95, n), _u(rng, 80, 112, n)
-        d = _u(rng, 25, 75, n)
+        m, p = _u(rng, 50, 92, n), _u(rng, 70, 108, n)
+        d = _u(rng, 20, 65, n)
     elif state == "half":
         m, p = _u(rng, 20, 60, n), _u(rng, 35, 75, n)
         d = _u(rng, 15, 45, n)
-    else:  # relax: a loose open hand, between extended and half-closed
-        m, p = _u(rng, 15, 40, n), _u(rng, 25, 55, n)
-        d = _u(rng, 10, 35, n)
+    else:  # relax: a loose hand, clearly curled but less than half-closed
+        m, p = _u(rng, 25, 45, n), _u(rng, 40, 65, n)
+        d = _u(rng, 20, 40, n)
     return np.stack([m, p, d], axis=1)
 
 
@@ -274,7 +275,7 @@ _PATTERNS: dict[Shape, tuple[str, str, str, str]] = {
     NoneShape.PINKIE: ("fold", "fold", "fold", "ext"),
     NoneShape.MIDDLE: ("fold", "ext", "fold", "fold"),
     NoneShape.HALF_CLOSED: ("half", "half", "half", "half"),
-    NoneShape.RELAXED: ("relax", "relax", "half", "half"),
+    NoneShape.RELAXED: ("relax", "relax", "relax", "relax"),
     NoneShape.THUMB_DOWN: ("fold", "fold", "fold", "fold"),
 }
 
@@ -287,6 +288,9 @@ _GESTURE_PATTERNS = {
     (0, 1, 0, 0, 0), (0, 1, 1, 0, 0), (0, 1, 1, 1, 0), (0, 1, 1, 1, 1), (1, 1, 1, 1, 1), (0, 1, 0, 0, 1),
     (1, 0, 0, 0, 0), (0, 0, 0, 0, 0),  # thumb only is thumbs_up or thumb_down; a fist has its own family
     (0, 0, 1, 1, 1),  # okay-like when the index is half curled
+    (1, 1, 0, 0, 0), (1, 1, 1, 0, 0),  # a pointing hand's loose thumb; the "L" shapes are their own families
+    # an open hand with one finger hidden behind the others is still a five to the camera
+    (1, 1, 1, 1, 0), (1, 1, 1, 0, 1), (1, 1, 0, 1, 1), (1, 0, 1, 1, 1),
 }
 _OTHER_PATTERNS = [
     p for p in np.ndindex(2, 2, 2, 2, 2) if tuple(int(v) for v in p) not in _GESTURE_PATTERNS
@@ -318,10 +322,16 @@ def articulate(shape: Shape | str, rng: np.random.Generator, n: int = 1) -> Arti
         for f, state in enumerate(_PATTERNS[shape]):
             if state == "ok":
                 # a ring: the index curls so that its tip meets the thumb tip
-                fingers[:, f, :3] = np.stack([_u(rng, 25, 55, n), _u(rng, 35, 75, n), _u(rng, 15, 45, n)], axis=1)
+                fingers[:, f, :3] = np.stack([_u(rng, 30, 55, n), _u(rng, 45, 80, n), _u(rng, 25, 50, n)], axis=1)
             else:
                 fingers[:, f, :3] = _finger_state(rng, n, state)
         thumb_out[:] = shape in _THUMB_OUT
+    if shape in (NoneShape.HALF_CLOSED, NoneShape.RELAXED):
+        # one curl for the whole hand, each finger a little off it; the index is never the straightest by far,
+        # or the hand would be a loosely pointing `one`
+        common = fingers[:, 0, :3].copy()
+        for f in range(4):
+            fingers[:, f, :3] = common * rng.uniform(0.85, 1.2, (n, 1)) + _u(rng, -5, 5, n)[:, None]
     if shape is GestureLabel.TWO:
         fingers[:, 0, 3] += _u(rng, 2, 12, n)  # a V
         fingers[:, 1, 3] -= _u(rng, 2, 10, n)
@@ -347,6 +357,9 @@ def articulate(shape: Shape | str, rng: np.random.Generator, n: int = 1) -> Arti
         thumb[:, 2] = _u(rng, -10, 10, n)
         thumb[:, 3] = _u(rng, -15, 15, n)
     if shape is GestureLabel.ONE:
+        # pointing at something in front or below: the straight index bends at its base only
+        forward = rng.random(n) < 0.45
+        fingers[:, 0, 0] = np.where(forward, _u(rng, 30, 85, n), fingers[:, 0, 0])
         # a pointing hand often leaves its thumb loosely out along the index
         loose = rng.random(n) < 0.4
         tucked &= ~loose
@@ -462,10 +475,15 @@ def render(shape: Shape | str, person: PersonParams, pose: HandPose, intrinsics:
 # Relative frequency of the shapes in a synthetic training set. `none` gets about a third, spread over its family.
 SHAPE_WEIGHTS: dict[Shape, float] = {
     **{g: 1.0 for g in GestureLabel if g is not GestureLabel.NONE},
-    NoneShape.FIST: 0.8, NoneShape.CALL: 0.35, NoneShape.PINCH: 0.35, NoneShape.GUN: 0.35, NoneShape.GUN2: 0.2,
+    NoneShape.FIST: 1.2, NoneShape.CALL: 0.35, NoneShape.PINCH: 0.35, NoneShape.GUN: 0.35, NoneShape.GUN2: 0.2,
     NoneShape.PINKIE: 0.25, NoneShape.MIDDLE: 0.15, NoneShape.HALF_CLOSED: 0.35, NoneShape.RELAXED: 0.2,
     NoneShape.THUMB_DOWN: 0.45, NoneShape.OTHER: 0.35,
 }
+
+
+def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * (k @ k)
 
 
 def _image_angle(v: np.ndarray) -> np.ndarray:
@@ -482,27 +500,29 @@ def _sample_cameras(rng: np.random.Generator, n: int) -> list[Intrinsics]:
     return out
 
 
-def synthesize(shape: Shape | str, n: int, rng: np.random.Generator, *, noise: bool = True) -> dict[str, np.ndarray]:
+def synthesize(shape: Shape | str, n: int, rng: np.random.Generator, *, noise: bool = True,
+               _depth: int = 0) -> dict[str, np.ndarray]:
     """`n` random hands showing `shape`, as a camera would see them: people, poses, cameras and noise vary.
 
     Returns px (n,21,2) float32, m (n,21,3) float32, handedness (n,) str, label (n,) str.
     """
     shape = _parse_shape(shape)
-    art = articulate(shape, rng, n)
     people = [PersonParams.sample(rng) for _ in range(n)]
-    jh = joints_hand_frame(art, people)
+    jh = articulated_joints(shape, people, rng)
     hand = np.where(rng.random(n) < 0.5, Handedness.RIGHT.value, Handedness.LEFT.value)
-    # orientation: in-plane roll anywhere (the eight shapes are recognised at any roll), pitch and yaw within what a
-    # camera still sees of a palm; the thumb shapes get their roll from the thumb direction below
+    # in-plane roll anywhere (the eight shapes are recognised at any roll); the thumb shapes get theirs from the
+    # thumb direction below
     upright = rng.random(n) < 0.5
     roll = np.where(upright, rng.uniform(-50, 50, n), rng.uniform(-180, 180, n)) * _D
-    pitch = rng.uniform(-45, 45, n) * _D
-    yaw = rng.uniform(-65, 65, n) * _D
-    if shape in _THUMB_UP:
-        yaw = rng.uniform(-100, 100, n) * _D
-    rots = np.stack([rot_z(r) @ rot_x(p) @ rot_y(y) @ R0 for r, p, y in zip(roll, pitch, yaw, strict=True)])
+    # the palm turned away from the camera axis towards any side, mostly by up to 80 degrees, sometimes beyond, so
+    # that the fingers point at the camera or down past it (people point at things that way; MediaPipe still sees
+    # the hand). The back of the hand is covered by mirroring in training.
+    tilt = np.where(rng.random(n) < 0.7, rng.uniform(0, 80, n), rng.uniform(80, 140, n)) * _D
+    azimuth = rng.uniform(-180, 180, n) * _D
+    rots = np.stack([rot_z(r) @ _axis_angle(np.array([math.cos(a), math.sin(a), 0.0]), t) @ R0
+                     for r, a, t in zip(roll, azimuth, tilt, strict=True)])
     cams = _sample_cameras(rng, n)
-    depth = rng.uniform(0.25, 1.3, n)
+    depth = rng.uniform(0.2, 1.2, n)
     pos = np.zeros((n, 3))
     for i, k in enumerate(cams):
         # anywhere in the central part of the image
@@ -511,18 +531,32 @@ def synthesize(shape: Shape | str, n: int, rng: np.random.Generator, *, noise: b
         pos[i] = [(u - k.cx) * depth[i] / k.fx, (v - k.cy) * depth[i] / k.fy, depth[i]]
     jc = pose_joints(jh, rots, pos, hand)
     if shape in _THUMB_UP:
-        # turn the hand about the optical axis so that the thumb points where this shape wants it
-        px0 = np.stack([project(jc[i], cams[i]) for i in range(n)])
-        cur = _image_angle(px0[:, L.THUMB_TIP] - px0[:, L.THUMB_MCP])
+        # turn the hand about the optical axis so that the thumb points where this shape wants it (twice: with
+        # perspective, a turn in space is not quite the same turn in the image)
         if shape is GestureLabel.THUMBS_UP:
             want = rng.uniform(-45, 45, n) * _D
         else:
-            want = (rng.uniform(80, 280, n)) * _D  # down or sideways
-        delta = want - cur
-        centre = jc.mean(axis=1, keepdims=True)
-        rz = np.stack([rot_z(d) for d in delta])
-        jc = np.einsum("nij,nkj->nki", rz, jc - centre) + centre
+            want = (rng.uniform(80, 280, n)) * _D  # down, or held sideways
+        for _ in range(3):
+            px0 = np.stack([project(jc[i], cams[i]) for i in range(n)])
+            delta = want - _image_angle(px0[:, L.THUMB_TIP] - px0[:, L.THUMB_MCP])
+            centre = jc.mean(axis=1, keepdims=True)
+            rz = np.stack([rot_z(d) for d in delta])
+            jc = np.einsum("nij,nkj->nki", rz, jc - centre) + centre
     px = np.stack([project(jc[i], cams[i]) for i in range(n)])
+    if shape in _THUMB_UP:
+        # as the camera sees it, too: a thumb foreshortened onto the fist is no thumbs-up
+        size = np.maximum(np.linalg.norm(px[:, L.MIDDLE_MCP] - px[:, L.WRIST], axis=1),
+                          np.linalg.norm(px[:, L.INDEX_MCP] - px[:, L.PINKY_MCP], axis=1))
+        clear = np.linalg.norm(px[:, L.THUMB_TIP] - px[:, L.INDEX_PIP], axis=1) > 0.65 * size
+        # and pointing where it should (a thumb aimed at the camera has no stable direction in the image)
+        off = np.abs(np.angle(np.exp(1j * (_image_angle(px[:, L.THUMB_TIP] - px[:, L.THUMB_MCP]) - want))))
+        clear &= off < 20 * _D
+        if not clear.all() and _depth < 6:
+            more = synthesize(shape, int((~clear).sum()), rng, noise=False, _depth=_depth + 1)
+            px[~clear] = more["px"]
+            jc[~clear] = more["m"]
+            hand[~clear] = more["handedness"]
     if noise:
         px = add_landmark_noise(px, rng)
     return {
@@ -533,12 +567,40 @@ def synthesize(shape: Shape | str, n: int, rng: np.random.Generator, *, noise: b
     }
 
 
+def _accept(shape: Shape, j: np.ndarray) -> np.ndarray:
+    """Which hand-frame samples show `shape` unmistakably (the rest are drawn again)."""
+    palm = np.linalg.norm(j[:, L.MIDDLE_MCP] - j[:, L.WRIST], axis=1)
+    tip_to_pip = np.linalg.norm(j[:, L.THUMB_TIP] - j[:, L.INDEX_PIP], axis=1) / palm
+    tip_to_mcp = np.linalg.norm(j[:, L.THUMB_TIP] - j[:, L.INDEX_MCP], axis=1) / palm
+    if shape in _THUMB_UP:  # the thumb stands clear of the fist
+        return (tip_to_pip > 0.6) & (tip_to_mcp > 0.6) & finger_extended(j)[:, 0]
+    if shape in (GestureLabel.OKAY, NoneShape.PINCH):  # the thumb tip reached the index tip
+        return np.linalg.norm(j[:, L.THUMB_TIP] - j[:, L.INDEX_TIP], axis=1) / palm < 0.15
+    if shape is NoneShape.FIST:  # the thumb lies on the fist
+        return tip_to_pip < 0.45
+    return np.ones(len(j), dtype=bool)
+
+
+def articulated_joints(shape: Shape | str, people: list[PersonParams], rng: np.random.Generator) -> np.ndarray:
+    """Hand-frame joints (N,21,3) of `shape` for each person, drawn again until each shows it unmistakably."""
+    shape = _parse_shape(shape)
+    n = len(people)
+    jh = joints_hand_frame(articulate(shape, rng, n), people)
+    for _ in range(60):
+        bad = ~_accept(shape, jh)
+        if not bad.any():
+            break
+        idx = np.flatnonzero(bad)
+        jh[idx] = joints_hand_frame(articulate(shape, rng, len(idx)), [people[i] for i in idx])
+    return jh
+
+
 def add_landmark_noise(px: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Jitter like MediaPipe's: per landmark, per finger (a whole finger a little off) and on the tips."""
     n = px.shape[0]
     size = np.linalg.norm(px[:, L.MIDDLE_MCP] - px[:, L.WRIST], axis=1)
     size = np.maximum(size, np.linalg.norm(px[:, L.INDEX_MCP] - px[:, L.PINKY_MCP], axis=1))
-    sigma = (size * rng.uniform(0.005, 0.05, n))[:, None, None]
+    sigma = (size * rng.uniform(0.005, 0.08, n))[:, None, None]
     out = px + rng.normal(0, 1, px.shape) * sigma
     for name in ("thumb", *FINGERS):
         idx = list(FINGER_JOINTS[name][1:])
@@ -570,13 +632,16 @@ def finger_extended(joints: np.ndarray) -> np.ndarray:
     """(…, 5) booleans, thumb first: is each digit extended? Works on metric or pixel landmarks of one view.
 
     A finger is extended when its tip is clearly farther from the wrist than its PIP joint; the thumb when its
-    tip is far from the pinky's MCP (more than 3/4 of the palm length).
+    tip is far from the pinky's MCP (more than 3/4 of the palm length) and rests on no finger joint (none within
+    0.3 palm lengths).
     """
     j = np.asarray(joints, dtype=np.float64)
     wrist = j[..., L.WRIST, :]
     palm = np.linalg.norm(j[..., L.MIDDLE_MCP, :] - wrist, axis=-1)
     out = []
-    thumb = np.linalg.norm(j[..., L.THUMB_TIP, :] - j[..., L.PINKY_MCP, :], axis=-1) > 0.75 * palm
+    nearest = np.linalg.norm(j[..., L.INDEX_MCP :, :] - j[..., L.THUMB_TIP : L.THUMB_TIP + 1, :], axis=-1).min(axis=-1)
+    thumb = (np.linalg.norm(j[..., L.THUMB_TIP, :] - j[..., L.PINKY_MCP, :], axis=-1) > 0.75 * palm) & (
+        nearest > 0.3 * palm)
     out.append(thumb)
     for name in FINGERS:
         _mcp, pip, _dip, tip = FINGER_JOINTS[name]

@@ -104,6 +104,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> TrainResult:
     torch.set_num_threads(1)  # two cores shared with the other services and helpers
     torch.manual_seed(cfg.seed)
     t0 = time.monotonic()
+    if progress:
+        sys.stderr.write(f"synthesising {cfg.n_synthetic} hands...\n")
     x, y = build_dataset(cfg)
     rng = np.random.default_rng(cfg.seed + 1)
     order = rng.permutation(len(y))
@@ -143,7 +145,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> TrainResult:
             loss.backward()
             opt.step()
             sched.step()
-            tot_loss += float(loss) * len(idx)
+            tot_loss += float(loss.detach()) * len(idx)
             correct += int((out.argmax(1) == yb).sum())
         model.eval()
         with torch.no_grad():
@@ -249,6 +251,16 @@ def model_card(res: TrainResult, cfg: TrainConfig, extra_sections: str = "") -> 
         f"| **overall** | **{np.trace(res.confusion) / max(1, res.confusion.sum()) * 100:.2f} %** |",
         "",
         "Plots: `training_curves.png`, `confusion_synthetic.png`.",
+        "",
+        "## Limits",
+        "",
+        "- Only as good as the hand model: shapes, poses and MediaPipe's landmark errors are simulated, not learned "
+        "from people. Real rows that the simulation does not cover (a finger pointed straight at the camera, a palm "
+        "seen edge-on, a fist whose thumb MediaPipe places above the knuckles) are where it errs; record your own "
+        "rows (`omnirace gesture record`) and retrain with `--extra` to close the gap for your hand and camera.",
+        "- `one` and `five` are recognised at any in-plane roll (people point and open their hand at every angle); "
+        "`thumbs_up` only with the thumb within about 45 degrees of up, so a thumb held down or sideways is `none`.",
+        "- Handedness is used (left hands mirrored) but not needed: training mirrors half of every batch.",
     ]
     return "\n".join(lines) + "\n" + extra_sections
 

@@ -1,0 +1,5 @@
+import sys
+
+from services.gesture.main import main
+
+sys.exit(main())
