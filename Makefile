@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test lint models schemas bench clean
+.PHONY: demo run test lint models schemas bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -16,6 +16,10 @@ $(STAMP): pyproject.toml
 # the MediaPipe hand model, built once from the mediapipe 0.10.21 wheel on PyPI and cached
 models: $(STAMP)
 	$(BIN)/omnirace models fetch
+
+# the demo race on the embedded default: peer mode on loopback, simulated ArduCopter, virtual pilot -> report/
+demo: $(STAMP)
+	$(BIN)/omnirace demo
 
 # the full pipeline on the embedded default: peer mode on loopback, simulated ArduCopter, no camera needed
 run: models

@@ -58,6 +58,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "handpose": ("services.handpose.bench:main", "per-frame latency on the real videos, and our own overhead"),
     "arbiter": ("services.arbiter.bench:main", "gesture/hand in -> command out through the bus"),
     "pilot": ("services.pilot.bench:main", "the virtual pilot's cost per frame"),
+    "gesture": ("services.gesture.bench:main", "numpy classifier inference per hand"),
     "e2e": ("services.bench.e2e:main", "video frames -> all five services -> MAVLink: per stage and glass-to-MAVLink"),
     "soak": ("services.bench.soak:main", "the pipeline at 30 fps for minutes: memory growth and queues per service"),
 }
