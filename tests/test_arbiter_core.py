@@ -582,7 +582,9 @@ def test_no_setpoints_when_telemetry_says_not_airborne():
     assert not r.hold(G.FIVE, 0.5)[-1].setpoint.is_zero()
     r.airborne = False  # e.g. landed by the autopilot's own failsafe
     cmd = r.frame(G.FIVE)
-    assert cmd.setpoint.is_zero() and r.core.phase is Phase.ARMED
+    assert cmd.setpoint.is_zero() and "not airborne" in cmd.note  # at once
+    r.hold(G.FIVE, r.core.safety.landed_settle_s + 0.1)
+    assert r.core.phase is Phase.ARMED  # and after the settle time, on the ground for good
 
 
 def test_stale_telemetry_in_control_hovers():
@@ -726,3 +728,24 @@ def test_shipped_grammar_is_the_documented_table():
     assert documented <= table
     assert g.timing.hold_s == 0.4 and g.timing.window_s == 2.0
     assert g.control.fly is G.FIVE and set(g.control.exit) == {G.OKAY, G.ROCK}
+
+
+def test_one_on_the_ground_report_while_flying_does_not_drop_control():
+    # a restarted flightlink once reported a flying vehicle as "armed, on the ground" for a frame or two
+    r = Rig(safety=SafetyRules(landed_settle_s=2.0))
+    r.to_control()
+    r.airborne = False
+    r.hold(G.FIVE, 0.2)
+    r.airborne = True
+    r.hold(G.FIVE, 0.5)
+    assert r.core.phase is Phase.CONTROL, r.core.note
+
+
+def test_a_vehicle_really_on_the_ground_while_flying_returns_to_armed():
+    r = Rig(safety=SafetyRules(landed_settle_s=2.0))
+    r.to_flying()
+    r.airborne = False  # e.g. landed by the autopilot itself, still armed
+    r.settle(1.5)
+    assert r.core.phase is Phase.FLYING
+    r.settle(1.0)
+    assert r.core.phase is Phase.ARMED and "on the ground" in r.core.note

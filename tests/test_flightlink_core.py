@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 
-from common.messages import Action, Command, CommandSource, Setpoint
+from common.messages import Action, Command, CommandSource, LinkState, Setpoint
 from services.flightlink import core
 from services.flightlink.core import Ack, Cmd, Gate, Limits, Silence, VehicleState
 from services.sim.core import Copter, CopterParams, Result, stick_fraction
@@ -224,3 +224,16 @@ def test_a_gone_source_hovers_at_once_but_lands_on_the_usual_timer() -> None:
     g.on_command(cmd(ARB, forward=1.0), 5.0)  # restarted: its new commands count again
     assert g.setpoint(5.01).forward == 1.0
     assert not g.source_gone(CON)
+
+
+def test_link_is_connecting_until_the_vehicle_state_is_known_after_a_connection():
+    from services.flightlink.core import STATE_GRACE_S, VehicleState, link_state
+
+    s = VehicleState(last_heartbeat=100.0, connected_at=100.0, armed=True)
+    assert link_state(s, 100.1, timeout_s=3.0) is LinkState.CONNECTING  # armed, but landed state not yet heard
+    s.last_landed_state = 100.2
+    assert link_state(s, 100.3, timeout_s=3.0) is LinkState.CONNECTED
+    quiet = VehicleState(last_heartbeat=100.0 + STATE_GRACE_S, connected_at=100.0)  # never sends the state
+    assert link_state(quiet, 100.0 + STATE_GRACE_S + 0.1, timeout_s=3.0) is LinkState.CONNECTED
+    assert link_state(s, 104.0, timeout_s=3.0) is LinkState.LOST
+    assert link_state(VehicleState(), 1.0, timeout_s=3.0) is LinkState.CONNECTING

@@ -413,6 +413,8 @@ class Arbiter:
             if phase is Phase.TAKING_OFF:
                 if now - self._takeoff_since > self.safety.takeoff_timeout_s:
                     self._set_phase(Phase.ARMED, f"take-off not airborne after {self.safety.takeoff_timeout_s:g} s")
+            elif phase in _AIRBORNE_PHASES and now - (self._ground_since or now) < self.safety.landed_settle_s:
+                pass  # one report of "on the ground" while flying (a reconnecting link) must not drop CONTROL
             elif phase is not Phase.ARMED:
                 self._set_phase(Phase.ARMED, "on the ground, armed")
         elif phase is not Phase.DISARMED:

@@ -258,6 +258,8 @@ class VehicleState:
     battery_voltage: float = 0.0
     battery_remaining: int = -1
     last_heartbeat: float = -math.inf  # monotonic
+    connected_at: float = -math.inf  # first heartbeat of this connection
+    last_landed_state: float = -math.inf  # EXTENDED_SYS_STATE heard (monotonic)
     last_position: float = -math.inf
     status_text: str = ""
     texts: deque[tuple[float, str]] = field(default_factory=lambda: deque(maxlen=32))
@@ -275,10 +277,20 @@ class VehicleState:
         return [text for when, text in self.texts if when >= t]
 
 
+STATE_GRACE_S = 2.0  # an autopilot that never sends EXTENDED_SYS_STATE is taken as connected after this
+
+
 def link_state(state: VehicleState, now: float, timeout_s: float) -> LinkState:
+    """CONNECTED only once the vehicle's state is known: right after a (re)connection the heartbeat says
+    armed but position and landed state have not arrived yet, and "armed, on the ground" would be a lie about
+    a flying vehicle."""
     if state.last_heartbeat == -math.inf:
         return LinkState.CONNECTING
-    return LinkState.CONNECTED if now - state.last_heartbeat <= timeout_s else LinkState.LOST
+    if now - state.last_heartbeat > timeout_s:
+        return LinkState.LOST
+    if state.last_landed_state < state.connected_at and now - state.connected_at < STATE_GRACE_S:
+        return LinkState.CONNECTING
+    return LinkState.CONNECTED
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -207,7 +207,9 @@ class MavlinkAutopilot:
                 s.armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
                 s.mode_number = m.custom_mode
                 s.mode = mavutil.mode_mapping_acm.get(m.custom_mode, f"MODE_{m.custom_mode}")
-                s.link = LinkState.CONNECTED
+                if first:
+                    s.connected_at = now
+                s.link = link_state(s, now, self.link_timeout_s)
                 if first:
                     threading.Thread(target=self._on_first_heartbeat, daemon=True).start()
             elif kind == "LOCAL_POSITION_NED":
@@ -226,6 +228,7 @@ class MavlinkAutopilot:
                 s.battery_remaining = m.battery_remaining
             elif kind == "EXTENDED_SYS_STATE":
                 s.landed_state = _LANDED.get(m.landed_state, "")
+                s.last_landed_state = now
             elif kind == "EKF_STATUS_REPORT":
                 good = bool(m.flags & mavlink.EKF_POS_HORIZ_ABS) and not m.flags & mavlink.EKF_CONST_POS_MODE
                 s.has_position = good or now - s.last_position <= POSITION_FRESH_S

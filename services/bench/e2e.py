@@ -1,0 +1,468 @@
+"""`omnirace bench e2e`: glass-to-MAVLink latency through every service, each its own process.
+
+Frames of a real video go through capture -> handpose -> gesture -> arbiter -> flightlink -> MAVLink bytes to
+the simulated ArduCopter. The copter is first flown into CONTROL by the scripted operator hand (arm, take off,
+rock -> thumbs_up); then the video's open hand flies it. The arbiter runs with no dead zone so that every frame
+changes the demand: each frame's set-point then goes out at once and can be found on the wire by its value.
+
+Where the times come from: each message's `Header.stamps` (the time each stage finished), and for "written to
+the autopilot" a TCP tap between flightlink and the sim that time-stamps each SET_POSITION_TARGET_LOCAL_NED as
+its bytes arrive and matches it to its Command by value. The same stages are then run in one process with
+direct calls (no bus, the same video at the same rate, set-points written to a socket) as the baseline.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import math
+import os
+import statistics
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.messages import Command, Telemetry
+from services.bench.flying import SetpointWrite, arm_and_take_off, enter_control
+from services.bench.rig import LocalMesh, Rig
+
+log = logging.getLogger("omnirace.bench.e2e")
+
+
+def say(text: str = "") -> None:
+    """A result line for the user (this is a CLI tool)."""
+    sys.stdout.write(text + "\n")
+    sys.stdout.flush()
+
+SHARED = Path(os.environ.get("OMNIRACE_SHARED", Path(__file__).resolve().parents[3] / "shared"))
+DEFAULT_VIDEO = SHARED / "data" / "videos" / "samples_hand_landmarker_test_video.mp4"
+TARGET_P99_MS = 35.0
+TARGET_RATIO = 1.15
+# The bench's arbiter: no dead zone (every frame changes the demand) and timeouts long enough to switch from
+# the scripted hand to the camera without leaving CONTROL.
+ARBITER_ARGS = ("--dead-zone-deg", "0", "--dead-zone-depth-m", "0", "--control-timeout-s", "120",
+                "--stale-land-s", "300", "--lost-land-s", "300", "--takeoff-height", "4")
+
+
+# ---------------------------------------------------------------------------------------------------------
+# figures
+
+
+def summary_ms(values: list[float]) -> dict[str, float]:
+    """n, median, p99, max of seconds, in milliseconds."""
+    v = sorted(values)
+    if not v:
+        return {"n": 0}
+    return {"n": len(v), "median": round(statistics.median(v) * 1000, 2),
+            "p99": round(v[min(len(v) - 1, math.ceil(0.99 * len(v)) - 1)] * 1000, 2), "max": round(v[-1] * 1000, 2)}
+
+
+def fmt(s: dict[str, float]) -> str:
+    if not s.get("n"):
+        return "no samples"
+    return f"median {s['median']:7.2f} ms   p99 {s['p99']:7.2f} ms   max {s['max']:7.2f} ms   (n={s['n']})"
+
+
+def extract_frames(video: Path, out: Path, limit: int = 0) -> int:
+    """The video's frames as PNG files (lossless) for capture's image-folder source at any rate."""
+    import cv2
+
+    cap = cv2.VideoCapture(str(video))
+    n = 0
+    while True:
+        ok, img = cap.read()
+        if not ok or (limit and n >= limit):
+            break
+        cv2.imwrite(str(out / f"{n:05d}.png"), img)
+        n += 1
+    cap.release()
+    if n == 0:
+        raise RuntimeError(f"no frames in {video}")
+    return n
+
+
+def value_key(forward: float, right: float, down: float, yaw_rate: float) -> tuple[float, ...]:
+    """A set-point as the float32 values MAVLink carries."""
+    return tuple(float(np.float32(v)) for v in (forward, right, down, yaw_rate))
+
+
+@dataclass
+class Trace:
+    """One Command traced from its frame's capture to its set-point on the wire."""
+
+    capture: float
+    stamps: dict[str, float]
+    written: float
+
+
+def match_writes(commands: list[Command], writes: list[SetpointWrite], max_wait: float = 0.5) -> list[Trace]:
+    """Each frame that set a CONTROL demand, paired with the first write of that demand's values after the
+    command that carried it (float32 on the wire)."""
+    from services.flightlink.core import Limits, clamp_setpoint
+
+    by_value: dict[tuple[float, ...], list[SetpointWrite]] = {}
+    for w in writes:
+        by_value.setdefault(value_key(w.forward, w.right, w.down, w.yaw_rate), []).append(w)
+    out = []
+    for c in commands:
+        st = c.header.stamps
+        if c.state != "CONTROL" or c.setpoint.is_zero() or "capture" not in st or "arbiter" not in st:
+            continue
+        sp = clamp_setpoint(c.setpoint, Limits())
+        cands = by_value.get(value_key(sp.forward, sp.right, sp.down, sp.yaw_rate), [])
+        t_pub = st["arbiter"]
+        hit = next((w for w in cands if t_pub - 0.002 <= w.t <= t_pub + max_wait), None)
+        if hit is not None:
+            out.append(Trace(c.header.capture_time, dict(st), hit.t))
+    # a frame's lineage may ride on several commands (the arbiter's steady tick repeats the latest one): the
+    # frame reached the autopilot with the first of them
+    first: dict[float, Trace] = {}
+    for t in out:
+        if t.capture not in first or t.written < first[t.capture].written:
+            first[t.capture] = t
+    return sorted(first.values(), key=lambda t: t.capture)
+
+
+@dataclass
+class PipelineResult:
+    traces: list[Trace]
+    seconds: float
+    frames_published: int
+    commands: int
+    statuses: dict[str, Any] = field(default_factory=dict)
+    rss_mb: dict[str, list[tuple[float, float]]] = field(default_factory=dict)
+    vehicle: str = ""
+    load: float = float("nan")  # the machine's 1-minute load average at the end of the run
+
+
+def rss_mb(pid: int) -> float:
+    """Resident memory of a process, MB (Linux /proc)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
+SERVICES = ("capture", "handpose", "gesture", "arbiter", "flightlink", "sim")
+
+
+def bench_grammar(folder: Path, min_confidence: float) -> Path:
+    """The shipped grammar with another `min_confidence` (the camera's hand must count as `five`)."""
+    from services.arbiter.grammar import DEFAULT_GRAMMAR
+
+    text = DEFAULT_GRAMMAR.read_text()
+    if "min_confidence = " not in text:
+        raise RuntimeError(f"{DEFAULT_GRAMMAR} has no min_confidence to change")
+    lines = [f"min_confidence = {min_confidence}" if ln.startswith("min_confidence = ") else ln
+             for ln in text.splitlines()]
+    path = folder / "grammar.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@contextlib.contextmanager
+def pipeline(frames_dir: Path, fps: float, min_confidence: float = 0.5, say=say) -> Iterator[tuple[Rig, Any, Any]]:
+    """All six services on a private mesh, flown into CONTROL, with capture playing `frames_dir` at `fps`.
+
+    The gesture threshold and the grammar's `min_confidence` are lowered to `min_confidence`: with the
+    current gesture model the videos' open hand is `five` at 0.6-0.7, under the shipped 0.8, and a bench that
+    hovers measures nothing.
+    """
+    mesh = LocalMesh()
+    grammar = bench_grammar(frames_dir.parent, min_confidence)
+    rig = Rig(mesh, arbiter_args=(*ARBITER_ARGS, "--grammar", str(grammar)),
+              gesture_args=("--gesture-threshold", f"{min_confidence:g}"))
+    try:
+        say("starting sim, flightlink, gesture, arbiter, handpose ...")
+        rig.start_core()
+        hp = rig.start("handpose", wait=False)
+        mesh.wait_alive("handpose", 60, hp)
+        with rig.flying() as (op, watch):
+            say("flying into CONTROL with the scripted hand (arm, take off, rock -> thumbs_up) ...")
+            arm_and_take_off(op, watch, height=4.0)
+            enter_control(op, watch, show_five=False)
+            op.paused.set()  # from here on the camera's hand flies
+            say(f"capture: {frames_dir} at {fps:g} fps, looping")
+            rig.start("capture", "--source", f"images:{frames_dir}", "--fps", f"{fps:g}", "--loop")
+            watch.until("the camera's hand flying in CONTROL",
+                        lambda t, c: c is not None and c.state == "CONTROL" and "capture" in c.header.stamps
+                        and not c.setpoint.is_zero(), 30)
+            yield rig, op, watch
+    finally:
+        mesh.close()
+
+
+def measure(rig: Rig, watch: Any, seconds: float, sample_every: float = 5.0, say=say) -> PipelineResult:
+    """Record Commands and wire writes for `seconds` after a short warm-up."""
+    time.sleep(2.0)  # warm-up: filters settled, MediaPipe tracking
+    t0 = time.time()
+    rss: dict[str, list[tuple[float, float]]] = {s: [] for s in SERVICES}
+    pub0 = _published(rig, "capture")
+    next_sample = 0.0
+    while (now := time.time()) < t0 + seconds:
+        if now >= next_sample:
+            for s in SERVICES:
+                rss[s].append((now - t0, rss_mb(rig.procs[s].proc.pid)))
+            next_sample = now + sample_every
+            if seconds > 60:
+                say(f"  {now - t0:5.0f} s: " + "  ".join(f"{s} {rss[s][-1][1]:.0f} MB" for s in SERVICES))
+        time.sleep(min(0.5, max(0.0, t0 + seconds - now)))
+    t1 = time.time()
+    for s in SERVICES:
+        rss[s].append((t1 - t0, rss_mb(rig.procs[s].proc.pid)))
+    pub1 = _published(rig, "capture")
+    cmds = [c for c in watch.commands_since(t0) if c.header.capture_time >= t0]
+    assert rig.tap is not None
+    traces = match_writes(cmds, rig.tap.since(t0))
+    statuses = {}
+    for s in SERVICES:
+        st = rig.status(s)
+        statuses[s] = {"received": st.received, "published": st.published, "rejected": st.rejected,
+                       "details": st.details} if st is not None else None
+    tele: Telemetry | None = watch.tele
+    vehicle = (f"armed={tele.armed} mode={tele.mode} airborne={tele.airborne} altitude={-tele.position_ned[2]:.1f} m"
+               if tele is not None else "no telemetry")
+    return PipelineResult(traces, t1 - t0, pub1 - pub0, len(cmds), statuses, rss, vehicle, os.getloadavg()[0])
+
+
+def _published(rig: Rig, service: str) -> int:
+    st = rig.status(service)
+    return st.published if st is not None else 0
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the single-process baseline
+
+
+class _SocketFile:
+    """What pymavlink's MAVLink object writes to: one TCP socket to a sink that drains it."""
+
+    def __init__(self) -> None:
+        import socket
+        import threading
+
+        self.server = socket.socket()
+        self.server.bind(("127.0.0.1", 0))
+        self.server.listen(1)
+        self.sock = socket.create_connection(self.server.getsockname())
+        peer, _ = self.server.accept()
+        self.sink = peer
+
+        def drain() -> None:
+            with contextlib.suppress(OSError):
+                while peer.recv(65536):
+                    pass
+
+        threading.Thread(target=drain, daemon=True).start()
+
+    def write(self, buf: bytes) -> None:
+        self.sock.sendall(buf)
+
+    def close(self) -> None:
+        for s in (self.sock, self.sink, self.server):
+            with contextlib.suppress(OSError):
+                s.close()
+
+
+def baseline(frames_dir: Path, fps: float, seconds: float, min_confidence: float = 0.5) -> list[float]:
+    """The same stages with direct calls in one process; glass-to-MAVLink of each frame that set a demand."""
+    os.environ.setdefault("MAVLINK20", "1")
+    import cv2
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    from common.messages import Gesture, GestureLabel, LinkState
+    from services.arbiter.control import ControlMapping
+    from services.arbiter.core import Arbiter, SafetyRules
+    from services.arbiter.grammar import load_grammar
+    from services.capture.core import build_frame, resolve_intrinsics
+    from services.flightlink.core import Limits, clamp_setpoint
+    from services.gesture.core import Classifier, GestureCore
+    from services.handpose.landmarker import Landmarker
+    from services.handpose.main import HandposeConfig, HandTracker
+    from services.handpose.models import resolve_model_path
+
+    images = [cv2.imread(str(p)) for p in sorted(frames_dir.glob("*.png"))]
+    h, w = images[0].shape[:2]
+    intr = resolve_intrinsics(w, h, 0.0, 0.0, -1.0, -1.0, 69.0)
+    offset = [0.0]
+
+    def clock() -> float:
+        return time.monotonic() + offset[0]
+
+    arb = Arbiter(load_grammar(bench_grammar(frames_dir.parent, min_confidence)), ControlMapping(dead_zone_deg=0.0, dead_zone_depth_m=0.0),
+                  SafetyRules(control_timeout_s=120, stale_land_s=300, lost_land_s=300), clock=clock)
+
+    def tele() -> Telemetry:
+        return Telemetry(link=LinkState.CONNECTED, armed=True, mode="GUIDED", airborne=True, has_position=True)
+
+    arb.service_alive("flightlink", True)
+    arb.on_telemetry(tele())
+    # rock -> thumbs_up, each held past the grammar's hold on the arbiter's clock (no waiting in real time)
+    for label in (GestureLabel.ROCK, GestureLabel.THUMBS_UP):
+        for _ in range(20):
+            offset[0] += 1 / 30
+            arb.on_telemetry(tele())
+            arb.on_gesture(Gesture(label=label, confidence=0.99, hand_detected=True))
+    if arb.phase.name != "CONTROL":
+        raise RuntimeError(f"baseline arbiter not in CONTROL: {arb.phase.name} ({arb.note})")
+
+    gcore = GestureCore(Classifier.load(), min_confidence)
+    link = _SocketFile()
+    mav = mavlink2.MAVLink(link, srcSystem=255, srcComponent=mavlink2.MAV_COMP_ID_MISSIONPLANNER)
+    mask = (mavlink2.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_Y_IGNORE
+            | mavlink2.POSITION_TARGET_TYPEMASK_Z_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_AX_IGNORE
+            | mavlink2.POSITION_TARGET_TYPEMASK_AY_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+            | mavlink2.POSITION_TARGET_TYPEMASK_YAW_IGNORE)
+    out: list[float] = []
+    period = 1.0 / fps
+    with Landmarker(resolve_model_path(None), video=True) as lm:
+        tracker = HandTracker(HandposeConfig(), lm)
+        seq = 0
+        t_end = time.monotonic() + seconds + 2.0
+        warm_until = time.monotonic() + 2.0
+        next_t = time.monotonic()
+        while time.monotonic() < t_end:
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            next_t += period
+            img = images[seq % len(images)]
+            seq += 1
+            capture_time = time.time()
+            frame = build_frame("baseline", seq, bgr=img, intrinsics=intr, capture_time=capture_time)
+            hand = tracker.process(frame)
+            arb.on_telemetry(tele())
+            changed = arb.on_hand(hand)
+            cmd = arb.command(seq)
+            if changed and arb.phase.name == "CONTROL" and not cmd.setpoint.is_zero():
+                sp = clamp_setpoint(cmd.setpoint, Limits())
+                mav.set_position_target_local_ned_send(0, 1, 1, mavlink2.MAV_FRAME_BODY_OFFSET_NED, mask, 0, 0, 0,
+                                                       sp.forward, sp.right, sp.down, 0, 0, 0, 0, sp.yaw_rate)
+                if time.monotonic() > warm_until:
+                    out.append(time.time() - capture_time)
+            arb.on_gesture(gcore.on_hand(hand))
+    link.close()
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------
+# report
+
+
+def stage_figures(traces: list[Trace]) -> dict[str, dict[str, float]]:
+    def delta(a: str, b: str) -> list[float]:
+        return [t.stamps[b] - t.stamps[a] for t in traces if a in t.stamps and b in t.stamps]
+
+    figs = {
+        "capture -> handpose": summary_ms(delta("capture", "handpose")),
+        "handpose -> arbiter": summary_ms([t.stamps["arbiter"] - t.stamps["handpose"] for t in traces
+                                           if "gesture" not in t.stamps and "handpose" in t.stamps]),
+        "handpose -> gesture": summary_ms(delta("handpose", "gesture")),
+        "gesture -> arbiter": summary_ms(delta("gesture", "arbiter")),
+        "arbiter -> MAVLink written": summary_ms([t.written - t.stamps["arbiter"] for t in traces]),
+    }
+    return figs
+
+
+def report(res: PipelineResult, base: list[float], fps: float, base_load: float = float("nan"),
+           say=say) -> dict[str, Any]:
+    glass = [t.written - t.capture for t in res.traces]
+    g = summary_ms(glass)
+    b = summary_ms(base)
+    ratio = (g["median"] / b["median"]) if g.get("n") and b.get("n") else float("nan")
+    frames_traced = len({t.capture for t in res.traces})
+    # frames captured after this one while it was still on its way: 0 means nothing waited behind it
+    in_flight = [math.floor((t.written - t.capture) * fps) for t in res.traces]
+    thirds = len(glass) // 3
+    early = summary_ms(glass[:thirds]) if thirds else {"n": 0}
+    late = summary_ms(glass[-thirds:]) if thirds else {"n": 0}
+    stages = stage_figures(res.traces)
+    hp = (res.statuses.get("handpose") or {}).get("details", {})
+    fl = (res.statuses.get("flightlink") or {}).get("details", {})
+    say("")
+    say(f"omnirace bench e2e: {res.seconds:.0f} s at {fps:g} fps, 6 processes "
+        "(capture -> handpose -> gesture -> arbiter -> flightlink -> sim)")
+    say(f"  glass-to-MAVLink, pipeline     {fmt(g)}")
+    say(f"  glass-to-MAVLink, one process  {fmt(b)}")
+    say(f"  ratio at the median            {ratio:.2f}x")
+    say("  per stage (pipeline; the set-point follows the hand, the gesture joins from the side):")
+    for k, v in stages.items():
+        say(f"    {k:28s} {fmt(v)}")
+    if isinstance(fl.get("cmd_to_mavlink_ms"), dict):
+        c = fl["cmd_to_mavlink_ms"]
+        say(f"    flightlink's own probe: command -> MAVLink write median {c.get('median', float('nan'))} ms, "
+            f"p99 {c.get('p99', float('nan'))} ms (n={c.get('n', 0)})")
+    if hp:
+        say(f"    handpose: MediaPipe {hp.get('ms_mediapipe_median')} ms, ours {hp.get('ms_ours_median')} ms (median)")
+    say(f"  sustained: {res.frames_published / res.seconds:.1f} frames/s captured, "
+        f"{frames_traced / res.seconds:.1f} frames/s traced to a set-point on the wire, "
+        f"{res.commands / res.seconds:.1f} commands/s")
+    say(f"  frames queued: frames captured while one was in flight: max {max(in_flight, default=0)}, "
+        f"p99 {sorted(in_flight)[int(0.99 * (len(in_flight) - 1))] if in_flight else 0}; "
+        f"latency first third {early.get('median', float('nan'))} ms, last third {late.get('median', float('nan'))} "
+        "ms (median)")
+    say(f"  vehicle at the end: {res.vehicle}")
+    say(f"  machine: {os.cpu_count()} cores, load average {res.load:.2f} after the pipeline run, "
+        f"{base_load:.2f} after the baseline (other processes share these cores)")
+    verdicts = {
+        f"p99 <= {TARGET_P99_MS:g} ms": bool(g.get("n")) and g["p99"] <= TARGET_P99_MS,
+        f"median <= {TARGET_RATIO:g}x one process": math.isfinite(ratio) and ratio <= TARGET_RATIO,
+        "zero frames queued": bool(in_flight) and max(in_flight) <= 1 and (late.get("median", 0) <= 1.5 * early.get("median", 1)),
+    }
+    say("  targets: " + "; ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in verdicts.items()))
+    return {"fps": fps, "seconds": res.seconds, "glass_to_mavlink_ms": g, "baseline_ms": b, "ratio_median": ratio,
+            "stages_ms": stages, "frames_captured_per_s": res.frames_published / res.seconds,
+            "frames_traced_per_s": frames_traced / res.seconds, "commands_per_s": res.commands / res.seconds,
+            "max_frames_in_flight": max(in_flight, default=0), "targets": verdicts, "statuses": res.statuses,
+            "rss_mb": res.rss_mb, "vehicle": res.vehicle, "load_pipeline": res.load, "load_baseline": base_load}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="omnirace bench e2e", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--video", type=Path, default=DEFAULT_VIDEO, help="a video with one hand (default: %(default)s)")
+    p.add_argument("--fps", type=float, default=30.0, help="capture rate (the video's frames replayed at it)")
+    p.add_argument("--seconds", type=float, default=20.0, help="measured time of each run (after a 2 s warm-up)")
+    p.add_argument("--min-confidence", type=float, default=0.5,
+                   help="gesture threshold and grammar min_confidence for the run (the shipped 0.8 hovers on the "
+                        "videos' hand with the current model)")
+    p.add_argument("--no-baseline", action="store_true", help="skip the single-process baseline")
+    p.add_argument("--json", type=Path, help="also write the figures to this JSON file")
+    ns = p.parse_args(argv)
+    if not ns.video.is_file():
+        p.exit(2, f"omnirace bench e2e: --video {ns.video}: no such file\n")
+    if not 1 <= ns.fps <= 120 or ns.seconds <= 0:
+        p.exit(2, "omnirace bench e2e: --fps must be 1..120 and --seconds positive\n")
+    logging.basicConfig(level=logging.WARNING)
+    with tempfile.TemporaryDirectory(prefix="omnirace-e2e-") as tmp:
+        frames = Path(tmp) / "frames"
+        frames.mkdir()
+        n = extract_frames(ns.video, frames)
+        say(f"{n} frames of {ns.video.name}")
+        try:
+            with pipeline(frames, ns.fps, ns.min_confidence) as (rig, _op, watch):
+                say(f"measuring {ns.seconds:g} s ...")
+                res = measure(rig, watch, ns.seconds)
+        except AssertionError as e:
+            sys.stderr.write(f"omnirace bench e2e: the pipeline did not fly: {e}\n")
+            return 1
+        base: list[float] = []
+        if not ns.no_baseline:
+            say(f"baseline: the same stages in one process, {ns.seconds:g} s ...")
+            base = baseline(frames, ns.fps, ns.seconds, ns.min_confidence)
+    figures = report(res, base, ns.fps, os.getloadavg()[0])
+    if ns.json is not None:
+        ns.json.write_text(json.dumps(figures, indent=2, default=str))
+    return 0

@@ -1,0 +1,142 @@
+"""`omnirace bench soak`: the whole pipeline for minutes at 30 fps; memory and queue growth of each service.
+
+The same rig as `omnirace bench e2e` (six processes, the copter flown into CONTROL, then a real video's hand
+flying it, looped). Every few seconds the resident memory of each service is read from /proc; the glass-to-
+MAVLink latency is kept per minute. A queue anywhere shows as latency that grows from one minute to the next
+and as frames reaching the set-points at a lower rate than they are captured; a leak as memory that grows.
+Targets (issue 8): growth under 20 MB per service over 10 minutes, no queue growth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from services.bench.e2e import (
+    DEFAULT_VIDEO,
+    SERVICES,
+    PipelineResult,
+    extract_frames,
+    fmt,
+    measure,
+    pipeline,
+    say,
+    summary_ms,
+)
+
+MEMORY_TARGET_MB = 20.0
+
+
+def analyse(res: PipelineResult, fps: float, window_s: float = 60.0) -> dict[str, Any]:
+    """Memory growth per service and latency per window, from one measured run."""
+    memory = {}
+    for s in SERVICES:
+        samples = [(t, m) for t, m in res.rss_mb.get(s, []) if math.isfinite(m)]
+        if not samples:
+            memory[s] = {"n": 0}
+            continue
+        first, last = samples[0][1], samples[-1][1]
+        memory[s] = {"n": len(samples), "start_mb": round(first, 1), "end_mb": round(last, 1),
+                     "max_mb": round(max(m for _, m in samples), 1), "growth_mb": round(last - first, 1)}
+    t0 = min((t.capture for t in res.traces), default=0.0)
+    windows: dict[int, list[float]] = {}
+    for t in res.traces:
+        windows.setdefault(int((t.capture - t0) // window_s), []).append(t.written - t.capture)
+    per_window = [{"window": i, **summary_ms(v), "traced_per_s": round(len(v) / window_s, 1)}
+                  for i, v in sorted(windows.items())]
+    medians = [w["median"] for w in per_window if w.get("n")]
+    growth = (medians[-1] - medians[0]) if len(medians) >= 2 else 0.0
+    frames_traced = len({t.capture for t in res.traces})
+    order = ("capture", "handpose", "arbiter")
+    out_of_order = sum(1 for t in res.traces
+                       if not t.capture <= t.stamps[order[0]] <= t.stamps[order[1]] <= t.stamps[order[2]] <= t.written)
+    return {
+        "out_of_order": out_of_order,
+        "seconds": res.seconds, "fps": fps, "memory": memory, "latency_windows": per_window,
+        "latency_median_growth_ms": round(growth, 2),
+        "captured_per_s": round(res.frames_published / res.seconds, 2) if res.seconds else 0.0,
+        "traced_per_s": round(frames_traced / res.seconds, 2) if res.seconds else 0.0,
+        "glass_to_mavlink_ms": summary_ms([t.written - t.capture for t in res.traces]),
+        "statuses": res.statuses, "vehicle": res.vehicle,
+    }
+
+
+def run(minutes: float, fps: float = 30.0, video: Path = DEFAULT_VIDEO, min_confidence: float = 0.5,
+        sample_every: float = 10.0) -> dict[str, Any]:
+    """One soak; returns the figures of `analyse` (raises AssertionError if the pipeline does not fly)."""
+    with tempfile.TemporaryDirectory(prefix="omnirace-soak-") as tmp:
+        frames = Path(tmp) / "frames"
+        frames.mkdir()
+        n = extract_frames(video, frames)
+        say(f"{n} frames of {video.name}, looped at {fps:g} fps for {minutes:g} min")
+        with pipeline(frames, fps, min_confidence) as (rig, _op, watch):
+            res = measure(rig, watch, minutes * 60.0, sample_every=sample_every)
+            alive = {s: rig.procs[s].proc.poll() is None for s in SERVICES}
+    out = analyse(res, fps, window_s=60.0 if minutes >= 2 else max(5.0, minutes * 60 / 3))
+    out["alive_at_end"] = alive
+    return out
+
+
+def report(fig: dict[str, Any]) -> bool:
+    say("")
+    say(f"omnirace bench soak: {fig['seconds'] / 60:.1f} min at {fig['fps']:g} fps, 6 processes")
+    say("  resident memory (MB): start -> end (growth), max")
+    ok_mem = True
+    for s, m in fig["memory"].items():
+        if not m.get("n"):
+            say(f"    {s:11s} no samples")
+            ok_mem = False
+            continue
+        flag = "" if m["growth_mb"] < MEMORY_TARGET_MB else "   <-- over the target"
+        ok_mem &= m["growth_mb"] < MEMORY_TARGET_MB
+        say(f"    {s:11s} {m['start_mb']:7.1f} -> {m['end_mb']:7.1f} ({m['growth_mb']:+6.1f}), max {m['max_mb']:7.1f}{flag}")
+    say("  glass-to-MAVLink per window:")
+    for w in fig["latency_windows"]:
+        say(f"    window {w['window']:2d}: {fmt(w)}, {w['traced_per_s']} frames/s traced")
+    say(f"  overall: {fmt(fig['glass_to_mavlink_ms'])}")
+    say(f"  frames: {fig['captured_per_s']} /s captured, {fig['traced_per_s']} /s traced to a set-point on the wire")
+    say(f"  median latency change first -> last window: {fig['latency_median_growth_ms']:+.2f} ms")
+    say(f"  services alive at the end: {', '.join(s for s, a in fig['alive_at_end'].items() if a) or 'none'}")
+    say(f"  vehicle at the end: {fig['vehicle']}")
+    # a queue that grows makes each window slower than all before it; a shared machine makes them wander
+    wins = [w for w in fig["latency_windows"] if w.get("n")]
+    no_queue = len(wins) < 2 or (wins[-1]["median"] <= max(w["median"] for w in wins[:-1]) + 10.0
+                                 and wins[-1]["traced_per_s"] >= 0.9 * wins[0]["traced_per_s"])
+    all_alive = all(fig["alive_at_end"].values())
+    say(f"  targets: memory growth < {MEMORY_TARGET_MB:g} MB each: {'met' if ok_mem else 'NOT met'}; "
+        f"no queue growth (last window's median within 10 ms of the earlier windows' worst, its traced rate "
+        f">= 90 % of the first's): {'met' if no_queue else 'NOT met'}; "
+        f"all services alive: {'yes' if all_alive else 'NO'}")
+    return ok_mem and no_queue and all_alive
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="omnirace bench soak", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--minutes", type=float, default=10.0, help="measured duration (after a 2 s warm-up)")
+    p.add_argument("--fps", type=float, default=30.0, help="capture rate")
+    p.add_argument("--video", type=Path, default=DEFAULT_VIDEO, help="a video with one hand, looped")
+    p.add_argument("--min-confidence", type=float, default=0.5,
+                   help="gesture threshold and grammar min_confidence for the run (see omnirace bench e2e)")
+    p.add_argument("--sample-every", type=float, default=10.0, help="seconds between memory samples")
+    p.add_argument("--json", type=Path, help="also write the figures to this JSON file")
+    ns = p.parse_args(argv)
+    if not ns.video.is_file():
+        p.exit(2, f"omnirace bench soak: --video {ns.video}: no such file\n")
+    if ns.minutes <= 0 or not 1 <= ns.fps <= 120 or ns.sample_every <= 0:
+        p.exit(2, "omnirace bench soak: --minutes and --sample-every must be positive, --fps 1..120\n")
+    logging.basicConfig(level=logging.WARNING)
+    try:
+        fig = run(ns.minutes, ns.fps, ns.video, ns.min_confidence, ns.sample_every)
+    except AssertionError as e:
+        say(f"omnirace bench soak: the pipeline did not fly: {e}")
+        return 1
+    report(fig)
+    if ns.json is not None:
+        ns.json.write_text(json.dumps(fig, indent=2, default=str))
+    return 0

@@ -1,0 +1,125 @@
+"""kill -9 of capture, handpose, gesture or arbiter while flying in CONTROL (issue 8, faults).
+
+Every service is a real process on a private mesh: sim <- (MAVLink tap) <- flightlink <- arbiter <- gesture, plus
+capture and handpose. The operator's hand is the gesture package's parametric hand published as Hand messages,
+so the real gesture service classifies the shapes and the real arbiter flies them. capture runs the synthetic
+source at a rate so low (one frame per 100 s) that handpose holds its liveliness token without putting "no hand"
+messages into the operator's stream: the arbiter watches both tokens, which is what these tests kill.
+
+What is asserted is what reached the vehicle: the velocity set-points on the MAVLink wire (the tap) and the
+vehicle's state in Telemetry, timed from the kill by message and wire time stamps.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import pytest
+
+from common.messages import Action
+from services.bench.flying import (
+    G,
+    arm_and_take_off,
+    enter_control,
+    fly_forward,
+    horizontal_speed,
+    missing_models,
+)
+from services.bench.rig import Rig
+
+HOVER_WITHIN_S = 0.25
+STALE_LAND_S = 6.0  # arbiter --stale-land-s: long enough for a restarted handpose to load MediaPipe first
+FLIGHTLINK_LAND_S = 4.0  # flightlink --land-after: the timeout that lands when the arbiter is gone
+PERCEPTION_ARGS = {"capture": ("--source", "synthetic", "--fps", "0.01", "--width", "160", "--height", "120"),
+                   "handpose": ()}
+
+
+@pytest.fixture(autouse=True)
+def _models():
+    why = missing_models(handpose=True)
+    if why:
+        pytest.skip(why)
+
+
+def _rig(mesh) -> Rig:
+    rig = Rig(mesh, arbiter_args=("--stale-land-s", str(STALE_LAND_S), "--takeoff-height", "1.0"),
+              flightlink_args=("--land-after", str(FLIGHTLINK_LAND_S)))
+    rig.start_core()
+    hp = rig.start("handpose", *PERCEPTION_ARGS["handpose"], wait=False)
+    cap = rig.start("capture", *PERCEPTION_ARGS["capture"], wait=False)
+    mesh.wait_alive("handpose", 60, hp)
+    mesh.wait_alive("capture", 60, cap)
+    return rig
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("victim", ["capture", "handpose", "gesture", "arbiter"])
+def test_kill_9_while_flying_in_control_hovers_then_lands_and_never_resumes_by_itself(mesh, victim):
+    rig = _rig(mesh)
+    late: list[str] = []  # the timing checks are reported after the whole scenario has run
+    with rig.flying() as (op, watch):
+        tap = rig.tap
+        assert tap is not None
+        arm_and_take_off(op, watch, height=1.0)
+        enter_control(op, watch)
+        fly_forward(op, watch, tap)
+
+        # 1. kill -9: the vehicle gets a zero set-point within 250 ms, then only zeros, and stops
+        t_kill = time.time()
+        rig.procs[victim].kill9()
+        zero = tap.until("hover (zero velocity)", lambda w: w.is_zero(), after=t_kill, timeout=3)
+        hover_s = zero.t - t_kill
+        last_cmd = max((w.t for w in tap.since(t_kill - 1.0) if w.t < t_kill), default=t_kill)
+        print(f"kill -9 {victim}: zero set-point on the wire {hover_s * 1000:.0f} ms after the kill "
+              f"({(zero.t - last_cmd) * 1000:.0f} ms after the last write before it)")
+        if hover_s > HOVER_WITHIN_S:
+            late.append(f"first zero set-point reached the autopilot {hover_s * 1000:.0f} ms after kill -9 of "
+                        f"{victim} (target {HOVER_WITHIN_S * 1000:.0f} ms)")
+        watch.until("the vehicle stopped", lambda t, c: t is not None and horizontal_speed(t) < 0.15, 8)
+        t_stopped = time.time()
+        assert all(w.is_zero() for w in tap.since(zero.t)), "a non-zero set-point after the hover"
+        tele = watch.tele
+        assert tele is not None and tele.airborne and tele.armed, "hovering in the air, not landed"
+
+        # 2. restart it: the operator still shows five tilted forward, but CONTROL does not come back by itself
+        t_alive = rig.restart(victim)
+        watch.until("1.5 s of commands after the restart",
+                    lambda t, c: c is not None and c.header.stamps.get("arbiter", 0.0) > t_alive + 1.5, 10)
+        after = watch.commands_since(t_alive)
+        assert after, "the arbiter commands after the restart"
+        assert all(c.state != "CONTROL" for c in after), f"CONTROL resumed by itself: {after[-1].note}"
+        assert all(c.setpoint.is_zero() for c in after), "a set-point without the operator re-entering CONTROL"
+        assert all(w.is_zero() for w in tap.since(zero.t)), "a non-zero set-point on the wire after the restart"
+        held = [s.msg.position_ned for s in watch.telemetry_since(t_stopped)]
+        drift = max(math.dist(held[0][:2], p[:2]) for p in held)
+        assert drift < 0.5, f"position not held while hovering: drifted {drift:.2f} m"
+
+        # 3. the operator re-enters CONTROL: the hand flies again
+        op.show(G.FIVE)
+        enter_control(op, watch)
+        fly_forward(op, watch, tap)
+
+        # 4. kill -9 again and leave it dead: hover, then LAND after the configured timeout, then stay down
+        timeout = FLIGHTLINK_LAND_S if victim == "arbiter" else STALE_LAND_S
+        t_kill2 = time.time()
+        rig.procs[victim].kill9()
+        zero2 = tap.until("hover after the second kill", lambda w: w.is_zero(), after=t_kill2, timeout=3)
+        if zero2.t - t_kill2 > HOVER_WITHIN_S:
+            late.append(f"second kill: zero set-point after {(zero2.t - t_kill2) * 1000:.0f} ms")
+        t_land = watch.until("mode LAND", lambda t, c: t is not None and t.mode == "LAND", timeout + 6)
+        waited = t_land - t_kill2
+        print(f"kill -9 {victim} again: zero set-point after {(zero2.t - t_kill2) * 1000:.0f} ms, "
+              f"LAND after {waited:.2f} s (timeout {timeout:g} s)")
+        assert waited >= timeout - 0.3, f"landed {waited:.1f} s after the kill, before the {timeout:g} s timeout"
+        assert waited <= timeout + 2.0, f"landed only {waited:.1f} s after the kill (timeout {timeout:g} s)"
+        t_down = watch.until("landed and disarmed", lambda t, c: t is not None and not t.armed and not t.airborne, 40)
+        # the operator keeps showing five: nothing may arm or lift the vehicle again
+        watch.until("2 s of telemetry on the ground", lambda t, c: bool(watch.teles) and watch.teles[-1].t > t_down + 2, 5)
+        since_land = watch.telemetry_since(t_land)
+        armed_again = [s for s in since_land if s.t > t_down and s.msg.armed]
+        assert not armed_again, "re-armed by itself after landing"
+        climbs = [s for s in since_land if s.msg.velocity_ned[2] < -0.3]
+        assert not climbs, "climbed (took off) by itself after the landing began"
+        assert not [c for c in watch.commands_since(t_kill2) if c.action in (Action.ARM, Action.TAKEOFF)]
+    assert not late, "; ".join(late)

@@ -1,0 +1,93 @@
+"""The soak and e2e benches as short smoke runs (the 10-minute soak is `omnirace bench soak`), and the pairing of
+Commands with the set-points seen on the MAVLink wire that both benches rely on."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.messages import Command, CommandSource, Header, Setpoint
+from services.bench.e2e import SERVICES, Trace, match_writes, stage_figures
+from services.bench.flying import SetpointWrite, missing_models
+
+
+def _cmd(t_capture: float, t_arbiter: float, forward: float, state: str = "CONTROL") -> Command:
+    header = Header(seq=1, capture_time=t_capture, stamps={"capture": t_capture, "handpose": t_capture + 0.010,
+                                                          "arbiter": t_arbiter})
+    return Command(header=header, source=CommandSource.ARBITER, setpoint=Setpoint(forward=forward, down=0.1),
+                   state=state)
+
+
+def _write(t: float, forward: float) -> SetpointWrite:
+    # what MAVLink carries: float32
+    return SetpointWrite(t, 1, float(np.float32(forward)), 0.0, float(np.float32(0.1)), 0.0)
+
+
+def test_commands_are_paired_with_the_first_write_of_their_value_after_publication():
+    cmds = [_cmd(100.0, 100.020, 0.5), _cmd(100.033, 100.050, 0.6), _cmd(100.066, 100.080, 0.6),
+            _cmd(100.1, 100.12, 0.7, state="FLYING"), _cmd(100.2, 100.22, 0.0)]
+    writes = [_write(99.0, 0.6),  # the same value long before: not this command's
+              _write(100.021, 0.5), _write(100.051, 0.6), _write(100.081, 0.6), _write(100.121, 0.7)]
+    traces = match_writes(cmds, writes)
+    got = [(round(t.capture, 3), round(t.written, 3)) for t in traces]
+    # FLYING and zero set-points are not CONTROL demands; the repeated 0.6 pairs with the write after each command
+    assert got == [(100.0, 100.021), (100.033, 100.051), (100.066, 100.081)]
+    figs = stage_figures(traces)
+    assert figs["capture -> handpose"]["median"] == pytest.approx(10.0, abs=0.01)
+    assert figs["arbiter -> MAVLink written"]["max"] == pytest.approx(1.0, abs=0.01)
+
+
+def test_a_frame_repeated_by_the_arbiter_tick_counts_once_with_its_first_write():
+    first = _cmd(100.0, 100.020, 0.5)
+    repeat = _cmd(100.0, 100.045, 0.5)  # the steady tick publishes the same lineage again
+    traces = match_writes([first, repeat], [_write(100.021, 0.5), _write(100.046, 0.5)])
+    assert [(t.capture, round(t.written, 3)) for t in traces] == [(100.0, 100.021)]
+
+
+def test_a_command_whose_value_never_reaches_the_wire_is_not_traced():
+    assert match_writes([_cmd(100.0, 100.02, 0.5)], [_write(100.021, 0.4), _write(100.9, 0.5)]) == []
+
+
+def test_trace_stage_figures_skip_stages_a_lineage_did_not_pass():
+    t = Trace(capture=1.0, stamps={"capture": 1.0, "handpose": 1.01, "gesture": 1.011, "arbiter": 1.012}, written=1.013)
+    figs = stage_figures([t])
+    assert figs["handpose -> arbiter"] == {"n": 0}  # this lineage came through the gesture service
+    assert figs["gesture -> arbiter"]["median"] == pytest.approx(1.0, abs=0.01)
+
+
+@pytest.mark.slow
+def test_soak_smoke_every_service_survives_and_frames_reach_the_wire():
+    why = missing_models(handpose=True)
+    if why:
+        pytest.skip(why)
+    from services.bench.soak import run
+
+    fig = run(minutes=10 / 60, fps=30.0, sample_every=2.0)
+    assert all(fig["alive_at_end"].values()), f"a service died: {fig['alive_at_end']}"
+    for s in SERVICES:
+        m = fig["memory"][s]
+        assert m["n"] >= 3 and m["start_mb"] > 10, f"memory of {s} not sampled: {m}"
+        st = fig["statuses"][s]
+        assert st is not None, f"{s} did not answer its status query"
+        assert st["rejected"] == 0, f"{s} rejected {st['rejected']} payloads in normal operation: {st}"
+    assert fig["captured_per_s"] > 0
+    g = fig["glass_to_mavlink_ms"]
+    assert g["n"] > 0, "no frame traced from capture to a set-point on the MAVLink wire"
+    assert fig["out_of_order"] == 0, "a trace whose stage times are not in causal order"
+    assert fig["latency_windows"], "latency per window"
+
+
+@pytest.mark.slow
+def test_single_process_baseline_traces_frames_to_mavlink_writes(tmp_path, shared):
+    why = missing_models(handpose=True)
+    if why:
+        pytest.skip(why)
+    from services.bench.e2e import baseline, extract_frames
+
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    n = extract_frames(shared / "videos" / "samples_hand_landmarker_test_video.mp4", frames, limit=90)
+    assert n == 90
+    out = baseline(frames, 30.0, 3.0)
+    assert out, "the one-process baseline wrote no set-point"
+    assert all(0 < v < 1.0 for v in out)
