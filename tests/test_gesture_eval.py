@@ -135,12 +135,13 @@ def _keypoint_accuracy(shared: Path, capsys: pytest.CaptureFixture[str]) -> floa
 
 
 @pytest.mark.xfail(strict=False, reason="issue 6 target (98 %) not reached yet: the shipped synthetic-trained model "
-                                        "measures about 90 % (services/gesture/model/MODEL_CARD.md)")
+                                        "measures 93.98 % (one 94.0, five 93.9, okay 100, none 93.4; "
+                                        "services/gesture/model/MODEL_CARD.md)")
 def test_shared_keypoints_target(shared: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """ISSUE 6 target: the real MediaPipe keypoints, mapped (Open five, Pointer one, OK okay, Close none)."""
     assert _keypoint_accuracy(shared, capsys) >= 98.0
 
 
 def test_shared_keypoints_no_regression(shared: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """Guards the level reached so far (about 90 %): a worse hand model or a broken feature path fails here."""
-    assert _keypoint_accuracy(shared, capsys) >= 88.0
+    """Guards the level reached so far (93.98 %): a worse hand model or a broken feature path fails here."""
+    assert _keypoint_accuracy(shared, capsys) >= 92.5

@@ -37,9 +37,10 @@ def test_extended_fingers_match_the_definition(label: GestureLabel) -> None:
     ext = hm.finger_extended(_hand_frame(label)).astype(int)
     want = np.array(EXPECTED[label])
     # index..pinky always as defined; the thumb in (nearly) every sample, except that a pointing `one` may hold
-    # its thumb loosely out along the index (as real pointing hands do), never stretched away like an "L"
+    # its thumb out, along the index or hanging away (as real pointing hands do); the camera never sees an "L"
+    # (test_gun_shows_an_l_and_a_pointing_hand_does_not)
     assert np.all(ext[:, 1:] == want[1:]), f"{label}: {np.unique(ext, axis=0)}"
-    assert np.mean(ext[:, 0] == want[0]) >= (0.6 if label is GestureLabel.ONE else 0.97)
+    assert np.mean(ext[:, 0] == want[0]) >= (0.4 if label is GestureLabel.ONE else 0.97)
 
 
 def test_okay_thumb_tip_touches_index_tip_and_three_fingers_are_up() -> None:
@@ -116,6 +117,50 @@ def test_thumbs_up_points_up_and_thumb_down_does_not() -> None:
         v = px[:, HandLandmark.THUMB_TIP] - px[:, HandLandmark.THUMB_MCP]
         from_up = np.degrees(np.abs(np.arctan2(v[:, 0], -v[:, 1])))
         assert np.mean(from_up < 60) > 0.95 if up else np.mean(from_up > 70) > 0.95
+
+
+def _image_angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    cos = np.sum(a * b, axis=1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+    return np.degrees(np.arccos(np.clip(cos, -1, 1)))
+
+
+def test_thumbs_up_is_a_fist_from_the_side_and_thumb_along_faces_the_camera() -> None:
+    """A thumbs-up's thumb crosses the wrist-to-knuckle line in the image; a fist facing the camera with the thumb
+    along that line (how real fists often look to MediaPipe) is a `none` shape."""
+    rng = np.random.default_rng(6)
+    L = HandLandmark
+    for shape, across in ((GestureLabel.THUMBS_UP, True), (hm.NoneShape.THUMB_ALONG, False)):
+        px = hm.synthesize(shape, 300, rng, noise=False)["px"].astype(np.float64)
+        a = _image_angle(px[:, L.THUMB_TIP] - px[:, L.THUMB_MCP], px[:, L.MIDDLE_MCP] - px[:, L.WRIST])
+        # (the generator redraws what fails, a bounded number of times: nearly all, not all)
+        share = np.mean(a > 50) if across else np.mean(a < 50)
+        assert share > 0.97, f"{shape}: {share:.3f} {np.percentile(a, [0, 50, 100])}"
+        assert hm.label_of(shape) is (GestureLabel.THUMBS_UP if across else GestureLabel.NONE)
+    ext = hm.finger_extended(_hand_frame(hm.NoneShape.THUMB_ALONG))
+    assert not ext[:, 1:].any()  # a fist
+
+
+def test_gun_shows_an_l_and_a_pointing_hand_does_not() -> None:
+    rng = np.random.default_rng(7)
+    L = HandLandmark
+    for shape in (GestureLabel.ONE, hm.NoneShape.GUN):
+        px = hm.synthesize(shape, 300, rng, noise=False)["px"].astype(np.float64)
+        size = np.linalg.norm(px[:, L.MIDDLE_MCP] - px[:, L.WRIST], axis=1)
+        size = np.maximum(size, np.linalg.norm(px[:, L.INDEX_MCP] - px[:, L.PINKY_MCP], axis=1))
+        thumb = px[:, L.THUMB_TIP] - px[:, L.THUMB_MCP]
+        index = px[:, L.INDEX_TIP] - px[:, L.INDEX_MCP]
+        el = ((_image_angle(thumb, index) > 60) & (np.linalg.norm(thumb, axis=1) > 0.5 * size)
+              & (np.linalg.norm(index, axis=1) > 0.6 * size))
+        assert np.mean(el) > 0.98 if shape is hm.NoneShape.GUN else np.mean(el) < 0.02
+
+
+def test_pointing_hands_include_the_view_from_in_front() -> None:
+    """Hands reaching towards the camera (fingers at the lens, palm down): a pointing index then hangs below its
+    knuckle, back towards the wrist side in the image, which upright views never show."""
+    L = HandLandmark
+    px = hm.synthesize(GestureLabel.ONE, 1000, np.random.default_rng(8), noise=False)["px"].astype(np.float64)
+    a = _image_angle(px[:, L.INDEX_MCP] - px[:, L.WRIST], px[:, L.INDEX_TIP] - px[:, L.INDEX_MCP])
+    assert 0.05 < np.mean(a > 100) < 0.5
 
 
 def test_dataset_has_every_label_and_is_reproducible() -> None:

@@ -81,12 +81,13 @@ def test_none_photos_never_become_command_gestures(photo_report: list[str]) -> N
     assert as_command.endswith(": 0")
 
 
-@pytest.mark.xfail(strict=False, reason="issue 6 target (90 %) not reached by every training run: the shipped model "
-                                        "gets 29/33 (two photos have no detected hand; see MODEL_CARD.md)")
 def test_photos_end_to_end_target(photo_report: list[str]) -> None:
     """ISSUE 6 target: >= 90 % of the scored photos right, end to end (photo -> MediaPipe -> classifier)."""
     assert float(photo_report[-1].split()[2]) >= 90.0
 
 
-def test_photos_end_to_end_no_regression(photo_report: list[str]) -> None:
-    assert float(photo_report[-1].split()[2]) >= 84.0
+def test_photos_use_the_lower_still_photo_detection_threshold(photo_report: list[str]) -> None:
+    """At MediaPipe's 0.5 default the `four` photo that fills its frame has no hand; `eval` detects at 0.2."""
+    missed = next(line for line in photo_report if line.startswith("no hand detected:"))
+    assert int(missed.split()[3]) <= 1, missed
+    assert not any("mpraw_four__07a5" in line and "no hand detected" in line for line in photo_report)

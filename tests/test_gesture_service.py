@@ -61,6 +61,26 @@ def test_single_hand_fast_path_matches_the_batch_path() -> None:
         assert pred.label is clf.labels[int(batch[i].argmax())]
 
 
+def test_fast_path_keeps_no_state_between_hands() -> None:
+    """predict reuses its working memory: one hand's numbers must not leak into the next verdict."""
+    clf = Classifier.load()
+    data = hm.synthesize_dataset(40, np.random.default_rng(8))
+    first = [clf.predict(px, Handedness(h)) for px, h in zip(data["px"], data["handedness"], strict=True)]
+    again = [clf.predict(px, Handedness(h)) for px, h in zip(data["px"][::-1], data["handedness"][::-1], strict=True)]
+    assert [p.probabilities for p in first] == [p.probabilities for p in again[::-1]]
+    # the input is not modified, and a degenerate hand (all landmarks on one pixel) gives finite numbers
+    px = data["px"][0].copy()
+    clf.predict(px, Handedness.LEFT)
+    assert np.array_equal(px, data["px"][0])
+    flat = clf.predict(np.full((21, 2), 7.0, np.float32))
+    assert all(np.isfinite(list(flat.probabilities.values())))
+    # a left hand is the mirror image of a right one
+    mirrored = px.copy()
+    mirrored[:, 0] = -mirrored[:, 0]
+    assert np.allclose(list(clf.predict(px, Handedness.LEFT).probabilities.values()),
+                       list(clf.predict(mirrored, Handedness.RIGHT).probabilities.values()), atol=1e-5)
+
+
 def test_service_over_zenoh(mesh: Mesh) -> None:
     mesh.start("gesture", "--gesture-threshold", "0.5")
     got: dict[str, Gesture] = {}
@@ -125,6 +145,19 @@ def test_benchmark_inference() -> None:
     print(f"\ngesture inference: {single * 1e6:.1f} us per hand one at a time (features + MLP + dict), "
           f"{batch * 1e6:.2f} us per hand in a batch; layers {clf.layer_sizes}")
     assert clf.predict(px[0]).label in GestureLabel
+
+
+def test_bench_gesture_prints_the_median(capsys: pytest.CaptureFixture[str]) -> None:
+    """`omnirace bench gesture` (services.gesture.bench:main) checks its fast path against the batch path, then
+    prints figures; the median per hand is its last line."""
+    from services.gesture.bench import main as bench_main
+
+    assert bench_main(["--calls", "200", "--runs", "3"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    print("\n".join(lines))
+    assert lines[-1].startswith("median per hand: ") and lines[-1].endswith(" us")
+    assert float(lines[-1].split()[3]) > 0
+    assert bench_main(["--model", "/nonexistent/weights.npz"]) == 2
 
 
 def test_record_from_the_live_hand_stream(mesh: Mesh, tmp_path) -> None:

@@ -6,9 +6,10 @@ No zenoh, cv2 or torch here: torch only trains (services.gesture.train); inferen
 from __future__ import annotations
 
 import math
+import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -55,8 +56,9 @@ def mirror_features(x: np.ndarray) -> np.ndarray:
     return m
 
 
-@dataclass(frozen=True)
-class Prediction:
+class Prediction(NamedTuple):
+    """A verdict (a named tuple, not a dataclass: building one is part of the per-hand budget)."""
+
     label: GestureLabel
     confidence: float
     probabilities: dict[GestureLabel, float]
@@ -79,6 +81,24 @@ class Classifier:
         self.biases = [np.ascontiguousarray(b, dtype=np.float32) for b in biases]
         self.labels = labels
         self.meta = meta or {}
+        # `predict`'s working memory, allocated once: one hand per frame must not pay for allocations. Each layer
+        # takes its bias as a last weight row against a last input holding the hand's scale s: unscaled landmarks
+        # in, every pre-activation comes out multiplied by s > 0, which ReLU keeps, and the logits are divided by s
+        # at the end. A left hand is mirrored by a first layer whose x rows are negated.
+        aug = [np.vstack([w, b[None]]).astype(np.float32) for w, b in zip(self.weights, self.biases, strict=True)]
+        w0_left = aug[0].copy()
+        w0_left[0:NUM_FEATURES:2] *= -1.0
+        self._w0 = {False: aug[0], True: w0_left}
+        self._w_rest = aug[1:]
+        self._x = np.empty(NUM_FEATURES + 1, dtype=np.float32)
+        self._rel = self._x[:NUM_FEATURES].reshape(NUM_LANDMARKS, 2)
+        self._sq = np.empty((NUM_LANDMARKS, 2), dtype=np.float32)
+        self._sq_rows = np.empty(NUM_LANDMARKS, dtype=np.float32)
+        self._ones2 = np.ones(2, dtype=np.float32)
+        self._hidden = [np.empty(w.shape[1] + 1, dtype=np.float32) for w in self.weights[:-1]]
+        self._hidden_body = [h[:-1] for h in self._hidden]
+        self._logits = np.empty(len(labels), dtype=np.float32)
+        self._lock = threading.Lock()  # the working memory is shared: one hand at a time
 
     @classmethod
     def load(cls, path: Path | str = DEFAULT_WEIGHTS) -> Classifier:
@@ -131,31 +151,35 @@ class Classifier:
         """The label of one hand; below `threshold` confidence it is `none` (the probabilities stay as they are).
 
         The same arithmetic as `features` + `probabilities`, without their batch bookkeeping: one hand per
-        frame is the service's case and it has a budget of tens of microseconds.
+        frame is the service's case and it has a budget of 50 µs (`omnirace bench gesture`). Safe to call from
+        several threads (they take turns over the working memory).
         """
         p = np.asarray(landmarks_px, dtype=np.float32)
         if p.shape != (NUM_LANDMARKS, 2):
             raise ValueError(f"landmarks must be (21, 2), got {p.shape}")
-        rel = p - p[0]
-        if handedness == Handedness.LEFT:
-            rel[:, 0] *= -1.0
-        scale = math.sqrt(float((rel * rel).sum(axis=1).max()))
-        h = rel.reshape(NUM_FEATURES)
-        if scale > 1e-9:
-            h = h * np.float32(1.0 / scale)
-        last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            h = h @ w
-            h += b
-            if i < last:
-                np.maximum(h, 0.0, out=h)
-        logits = h.tolist()
-        top = max(logits)
-        e = [math.exp(v - top) for v in logits]
+        x, rel, sq, rows, logits = self._x, self._rel, self._sq, self._sq_rows, self._logits
+        with self._lock:
+            np.subtract(p, p[0], out=rel)
+            np.multiply(rel, rel, out=sq)
+            np.dot(sq, self._ones2, out=rows)
+            scale2 = max(rows.tolist())
+            scale = math.sqrt(scale2) if scale2 > 1e-18 else 1.0
+            x[NUM_FEATURES] = scale
+            h, w = x, self._w0[handedness == Handedness.LEFT]
+            for nxt, buf, body in zip(self._w_rest, self._hidden, self._hidden_body, strict=True):
+                np.dot(h, w, out=body)
+                buf[-1] = scale
+                np.maximum(buf, 0.0, out=buf)
+                h, w = buf, nxt
+            np.dot(h, w, out=logits)
+            values = logits.tolist()
+        inv = 1.0 / scale
+        top = max(values)
+        e = [math.exp((v - top) * inv) for v in values]
         total = sum(e)
         probs = [v / total for v in e]  # each <= 1 exactly: e_i <= total
-        best = probs.index(max(probs))
-        conf = probs[best]
+        conf = max(probs)
+        best = probs.index(conf)
         label = self.labels[best] if conf >= threshold else GestureLabel.NONE
         return Prediction(label, conf, dict(zip(self.labels, probs, strict=True)))
 

@@ -41,6 +41,7 @@ class NoneShape(enum.StrEnum):
     HALF_CLOSED = "half_closed"
     RELAXED = "relaxed"  # fingers loosely curled, more towards the pinky
     THUMB_DOWN = "thumb_down"  # "dislike", or the thumb held sideways
+    THUMB_ALONG = "thumb_along"  # a fist facing the camera, the thumb up along the curled index
     OTHER = "other"  # any other combination of extended and curled fingers
 
 
@@ -277,11 +278,12 @@ _PATTERNS: dict[Shape, tuple[str, str, str, str]] = {
     NoneShape.HALF_CLOSED: ("half", "half", "half", "half"),
     NoneShape.RELAXED: ("relax", "relax", "relax", "relax"),
     NoneShape.THUMB_DOWN: ("fold", "fold", "fold", "fold"),
+    NoneShape.THUMB_ALONG: ("fold", "fold", "fold", "fold"),
 }
 
 # Which shapes have the thumb sticking out (the rest tuck it in, onto a finger or across the palm).
 _THUMB_OUT = {GestureLabel.FIVE, NoneShape.CALL, NoneShape.GUN, NoneShape.GUN2}
-_THUMB_UP = {GestureLabel.THUMBS_UP, NoneShape.THUMB_DOWN}
+_THUMB_UP = {GestureLabel.THUMBS_UP, NoneShape.THUMB_DOWN, NoneShape.THUMB_ALONG}
 
 # The eight gestures' (thumb, index, middle, ring, pinky) extension patterns, for the `OTHER` none family.
 _GESTURE_PATTERNS = {
@@ -345,28 +347,42 @@ def articulate(shape: Shape | str, rng: np.random.Generator, n: int = 1) -> Arti
     thumb[:, 2] = np.where(thumb_out, _u(rng, -10, 20, n), _u(rng, 15, 50, n))
     thumb[:, 3] = np.where(thumb_out, _u(rng, -15, 25, n), _u(rng, 20, 65, n))
     if shape in _THUMB_UP:
-        thumb[:, 0] = _u(rng, 0, 35, n)
-        thumb[:, 1] = _u(rng, 20, 55, n)
+        # thumbs-up: the thumb stands out radially, at about a right angle to the metacarpals (on a fist held
+        # thumb side up, the wrist-to-knuckle line is level and the thumb vertical)
+        thumb[:, 0] = _u(rng, 45, 85, n)
+        thumb[:, 1] = _u(rng, 0, 40, n)
         thumb[:, 2] = _u(rng, -10, 15, n)
         thumb[:, 3] = _u(rng, -15, 20, n)
         tucked[:] = False
+    if shape is NoneShape.THUMB_ALONG:
+        # lying along the radial side of the curled index, or standing a little off it; MediaPipe often draws
+        # such a thumb straighter and longer than it is
+        thumb[:, 0] = _u(rng, -5, 25, n)
+        thumb[:, 1] = _u(rng, 10, 45, n)
+        thumb[:, 2] = _u(rng, -10, 30, n)
+        thumb[:, 3] = _u(rng, -15, 40, n)
     if shape in (NoneShape.GUN, NoneShape.GUN2):
         # an "L": the thumb stands well away from the index, unlike a pointing hand's loose thumb
-        thumb[:, 0] = _u(rng, 55, 90, n)
-        thumb[:, 1] = _u(rng, 0, 25, n)
-        thumb[:, 2] = _u(rng, -10, 10, n)
-        thumb[:, 3] = _u(rng, -15, 15, n)
+        thumb[:, 0] = _u(rng, 80, 100, n)
+        thumb[:, 1] = _u(rng, 0, 20, n)
+        thumb[:, 2] = _u(rng, -10, 5, n)
+        thumb[:, 3] = _u(rng, -15, 5, n)
+        fingers[:, 0, 0] = _u(rng, -10, 15, n)
     if shape is GestureLabel.ONE:
         # pointing at something in front or below: the straight index bends at its base only
-        forward = rng.random(n) < 0.45
-        fingers[:, 0, 0] = np.where(forward, _u(rng, 30, 85, n), fingers[:, 0, 0])
-        # a pointing hand often leaves its thumb loosely out along the index
-        loose = rng.random(n) < 0.4
+        forward = rng.random(n) < 0.5
+        fingers[:, 0, 0] = np.where(forward, _u(rng, 30, 110, n), fingers[:, 0, 0])
+        fingers[:, 0, 1] = np.where(forward, _u(rng, 0, 25, n), fingers[:, 0, 1])
+        # a pointing hand often leaves its thumb out: loosely along the index, or hanging away from the hand
+        # (short of the "L" of `gun`, whose thumb stands at a right angle to a straight index)
+        loose = rng.random(n) < 0.55
         tucked &= ~loose
-        thumb[:, 0] = np.where(loose, _u(rng, 5, 30, n), thumb[:, 0])
-        thumb[:, 1] = np.where(loose, _u(rng, 5, 35, n), thumb[:, 1])
-        thumb[:, 2] = np.where(loose, _u(rng, 0, 30, n), thumb[:, 2])
-        thumb[:, 3] = np.where(loose, _u(rng, 0, 30, n), thumb[:, 3])
+        thumb[:, 0] = np.where(loose, _u(rng, 5, 60, n), thumb[:, 0])
+        # ... and a thumb hanging out of a hand that points down at something follows the index palmwards
+        follow = fingers[:, 0, 0] * rng.uniform(0.2, 0.9, n) + _u(rng, 5, 30, n)
+        thumb[:, 1] = np.where(loose, follow, thumb[:, 1])
+        thumb[:, 2] = np.where(loose, _u(rng, -5, 35, n), thumb[:, 2])
+        thumb[:, 3] = np.where(loose, _u(rng, -10, 35, n), thumb[:, 3])
     if shape in (GestureLabel.OKAY, NoneShape.PINCH):
         t_finger[:] = 0
         t_joint[:] = rng.uniform(2.85, 3.0, n)
@@ -477,7 +493,7 @@ SHAPE_WEIGHTS: dict[Shape, float] = {
     **{g: 1.0 for g in GestureLabel if g is not GestureLabel.NONE},
     NoneShape.FIST: 1.2, NoneShape.CALL: 0.35, NoneShape.PINCH: 0.35, NoneShape.GUN: 0.35, NoneShape.GUN2: 0.2,
     NoneShape.PINKIE: 0.25, NoneShape.MIDDLE: 0.15, NoneShape.HALF_CLOSED: 0.35, NoneShape.RELAXED: 0.2,
-    NoneShape.THUMB_DOWN: 0.45, NoneShape.OTHER: 0.35,
+    NoneShape.THUMB_DOWN: 0.45, NoneShape.THUMB_ALONG: 0.5, NoneShape.OTHER: 0.35,
 }
 
 
@@ -489,6 +505,18 @@ def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
 def _image_angle(v: np.ndarray) -> np.ndarray:
     """Angle of image vectors (N,2) from 'up' (-v), clockwise positive."""
     return np.arctan2(v[:, 0], -v[:, 1])
+
+
+_PALM_FLIP = rot_y(math.pi)  # in the hand frame: the same hand turned over about its fingers' axis
+
+# Share of the hands posed reaching towards the camera (synthesize), per shape; None: every other shape.
+TOWARD_CAMERA_SHARE: dict[Shape | None, float] = {GestureLabel.ONE: 0.3, None: 0.12}
+
+
+def _angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Unsigned angle between image vectors (N,2) and (N,2), radians."""
+    cross = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return np.abs(np.arctan2(cross, np.sum(a * b, axis=1)))
 
 
 def _sample_cameras(rng: np.random.Generator, n: int) -> list[Intrinsics]:
@@ -521,6 +549,16 @@ def synthesize(shape: Shape | str, n: int, rng: np.random.Generator, *, noise: b
     azimuth = rng.uniform(-180, 180, n) * _D
     rots = np.stack([rot_z(r) @ _axis_angle(np.array([math.cos(a), math.sin(a), 0.0]), t) @ R0
                      for r, a, t in zip(roll, azimuth, tilt, strict=True)])
+    # a hand reaching towards the camera: the fingers tipped at the lens, the palm down, the camera looking at
+    # the knuckles and the back of the hand. A pointing index then hangs down in front of the foreshortened palm
+    # and the curled fingers look long: the view behind most of the real pointing hands the first model missed
+    toward = rng.random(n) < TOWARD_CAMERA_SHARE.get(shape, TOWARD_CAMERA_SHARE[None])
+    # Any other hand held out that way shows its palm as often as its back (a pointing hand
+    # rarely does).
+    palm_up = rng.random(n) < (0.0 if shape is GestureLabel.ONE else 0.5)
+    for i in np.flatnonzero(toward):
+        rots[i] = (rot_z(rng.uniform(-45, 45) * _D) @ rot_y(rng.uniform(-35, 35) * _D)
+                   @ rot_x(rng.uniform(40, 85) * _D) @ R0 @ (_PALM_FLIP if palm_up[i] else np.eye(3)))
     cams = _sample_cameras(rng, n)
     depth = rng.uniform(0.2, 1.2, n)
     pos = np.zeros((n, 3))
@@ -530,11 +568,18 @@ def synthesize(shape: Shape | str, n: int, rng: np.random.Generator, *, noise: b
         v = rng.uniform(0.2, 0.8) * k.height
         pos[i] = [(u - k.cx) * depth[i] / k.fx, (v - k.cy) * depth[i] / k.fy, depth[i]]
     jc = pose_joints(jh, rots, pos, hand)
-    if shape in _THUMB_UP:
+    if shape in _THUMB_UP or shape is NoneShape.CALL:
         # turn the hand about the optical axis so that the thumb points where this shape wants it (twice: with
         # perspective, a turn in space is not quite the same turn in the image)
         if shape is GestureLabel.THUMBS_UP:
             want = rng.uniform(-45, 45, n) * _D
+        elif shape is NoneShape.THUMB_ALONG:
+            want = rng.uniform(-180, 180, n) * _D
+        elif shape is NoneShape.CALL:
+            # often held with the thumb up (at the ear): only the pinky tells it from a thumbs-up
+            px0 = np.stack([project(jc[i], cams[i]) for i in range(n)])
+            want = np.where(rng.random(n) < 0.6, rng.uniform(-60, 60, n) * _D,
+                            _image_angle(px0[:, L.THUMB_TIP] - px0[:, L.THUMB_MCP]))
         else:
             want = (rng.uniform(80, 280, n)) * _D  # down, or held sideways
         for _ in range(3):
@@ -544,19 +589,35 @@ def synthesize(shape: Shape | str, n: int, rng: np.random.Generator, *, noise: b
             rz = np.stack([rot_z(d) for d in delta])
             jc = np.einsum("nij,nkj->nki", rz, jc - centre) + centre
     px = np.stack([project(jc[i], cams[i]) for i in range(n)])
+    size = np.maximum(np.linalg.norm(px[:, L.MIDDLE_MCP] - px[:, L.WRIST], axis=1),
+                      np.linalg.norm(px[:, L.INDEX_MCP] - px[:, L.PINKY_MCP], axis=1))
+    clear = np.ones(n, dtype=bool)
+    if shape in (GestureLabel.ONE, NoneShape.GUN, NoneShape.GUN2):
+        # the "L" of a gun is what the camera sees: a long thumb at a wide angle to a long index; a pointing
+        # hand's thumb may hang out, but not like that
+        thumb_v = px[:, L.THUMB_TIP] - px[:, L.THUMB_MCP]
+        index_v = px[:, L.INDEX_TIP] - px[:, L.INDEX_MCP]
+        el = ((_angle_between(thumb_v, index_v) > 60 * _D) & (np.linalg.norm(thumb_v, axis=1) > 0.5 * size)
+              & (np.linalg.norm(index_v, axis=1) > 0.6 * size))
+        clear = ~el if shape is GestureLabel.ONE else el
     if shape in _THUMB_UP:
         # as the camera sees it, too: a thumb foreshortened onto the fist is no thumbs-up
-        size = np.maximum(np.linalg.norm(px[:, L.MIDDLE_MCP] - px[:, L.WRIST], axis=1),
-                          np.linalg.norm(px[:, L.INDEX_MCP] - px[:, L.PINKY_MCP], axis=1))
         clear = np.linalg.norm(px[:, L.THUMB_TIP] - px[:, L.INDEX_PIP], axis=1) > 0.65 * size
         # and pointing where it should (a thumb aimed at the camera has no stable direction in the image)
         off = np.abs(np.angle(np.exp(1j * (_image_angle(px[:, L.THUMB_TIP] - px[:, L.THUMB_MCP]) - want))))
         clear &= off < 20 * _D
-        if not clear.all() and _depth < 6:
-            more = synthesize(shape, int((~clear).sum()), rng, noise=False, _depth=_depth + 1)
-            px[~clear] = more["px"]
-            jc[~clear] = more["m"]
-            hand[~clear] = more["handedness"]
+        # a thumbs-up is a fist seen from its side, the thumb across the line from the wrist to the knuckles; with
+        # the palm or the back towards the camera the thumb runs along that line, and that fist is `none`
+        across = _angle_between(px[:, L.THUMB_TIP] - px[:, L.THUMB_MCP], px[:, L.MIDDLE_MCP] - px[:, L.WRIST])
+        if shape is NoneShape.THUMB_ALONG:
+            clear = across < 45 * _D
+        elif shape is GestureLabel.THUMBS_UP:
+            clear &= (across > 55 * _D) & (across < 140 * _D)
+    if not clear.all() and _depth < 6:
+        more = synthesize(shape, int((~clear).sum()), rng, noise=False, _depth=_depth + 1)
+        px[~clear] = more["px"]
+        jc[~clear] = more["m"]
+        hand[~clear] = more["handedness"]
     if noise:
         px = add_landmark_noise(px, rng)
     return {
@@ -572,10 +633,14 @@ def _accept(shape: Shape, j: np.ndarray) -> np.ndarray:
     palm = np.linalg.norm(j[:, L.MIDDLE_MCP] - j[:, L.WRIST], axis=1)
     tip_to_pip = np.linalg.norm(j[:, L.THUMB_TIP] - j[:, L.INDEX_PIP], axis=1) / palm
     tip_to_mcp = np.linalg.norm(j[:, L.THUMB_TIP] - j[:, L.INDEX_MCP], axis=1) / palm
+    if shape is NoneShape.THUMB_ALONG:  # judged as the camera sees it (synthesize)
+        return np.ones(len(j), dtype=bool)
     if shape in _THUMB_UP:  # the thumb stands clear of the fist
         return (tip_to_pip > 0.6) & (tip_to_mcp > 0.6) & finger_extended(j)[:, 0]
     if shape in (GestureLabel.OKAY, NoneShape.PINCH):  # the thumb tip reached the index tip
         return np.linalg.norm(j[:, L.THUMB_TIP] - j[:, L.INDEX_TIP], axis=1) / palm < 0.15
+    if shape is GestureLabel.ONE:  # the index still reaches away from the wrist
+        return finger_extended(j)[:, 1]
     if shape is NoneShape.FIST:  # the thumb lies on the fist
         return tip_to_pip < 0.45
     return np.ones(len(j), dtype=bool)

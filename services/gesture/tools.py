@@ -30,6 +30,10 @@ from services.gesture.datasets import (
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".webp"}
 COMMAND_GESTURES = (GestureLabel.OKAY, GestureLabel.ROCK, GestureLabel.THUMBS_UP)  # start or confirm commands
+# MediaPipe's palm detector and hand-presence thresholds for still photos. A photo is seen once, with no tracking
+# to fall back on, and its hand may fill the frame or be cut by its border: at the landmarker's 0.5 default some
+# photos of plain hands find none (the `four` photo of ../shared/data/hands is found from 0.2 on).
+PHOTO_MIN_CONFIDENCE = 0.2
 
 
 def out(line: str = "") -> None:
@@ -44,9 +48,23 @@ def _model_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", type=Path, default=DEFAULT_WEIGHTS, help=f"gesture weights (.npz) [default {DEFAULT_WEIGHTS}]")
 
 
-def _hand_model_arg(p: argparse.ArgumentParser) -> None:
+def _hand_model_arg(p: argparse.ArgumentParser, photos: bool = False) -> None:
     p.add_argument("--hand-model", type=Path, default=None,
                    help="MediaPipe hand_landmarker.task [default $OMNIRACE_HAND_MODEL or the `omnirace models fetch` cache]")
+    if photos:
+        p.add_argument("--min-detection", type=_unit_interval, default=PHOTO_MIN_CONFIDENCE,
+                       help="MediaPipe hand detection and presence confidence for photos, 0..1 "
+                            f"[default {PHOTO_MIN_CONFIDENCE}]")
+
+
+def _unit_interval(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"{v} outside 0..1")
+    return v
 
 
 def _guard(fn: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
@@ -116,7 +134,7 @@ def train(argv: list[str]) -> int:
                    help="after training, measure on this keypoint-csv file/folder (never trained on) for the model card")
     p.add_argument("--eval-images", type=Path, default=None,
                    help="after training, measure photo -> MediaPipe -> classifier on this folder of label folders")
-    _hand_model_arg(p)
+    _hand_model_arg(p, photos=True)
     ns = p.parse_args(argv)
     try:
         hidden = tuple(int(v) for v in ns.hidden.split(",") if v.strip())
@@ -144,7 +162,7 @@ def _train(ns: argparse.Namespace, hidden: tuple[int, ...]) -> int:
 
         plot_confusion(rep.confusion, LABELS, ns.out / "confusion_keypoints.png", "real keypoints (mapped)")
     if ns.eval_images is not None:
-        rep = evaluate_images(res.classifier, ns.eval_images, ns.hand_model, 0.0)
+        rep = evaluate_images(res.classifier, ns.eval_images, ns.hand_model, 0.0, min_detection=ns.min_detection)
         sections += "\n" + rep.markdown(f"Photos end to end ({ns.eval_images.name}: photo → MediaPipe → classifier)")
     weights = save_artefacts(res, cfg, ns.out, sections)
     size = weights.stat().st_size
@@ -238,7 +256,8 @@ def image_files(folder: Path) -> list[Path]:
 
 
 def evaluate_images(clf: Classifier, folder: Path, hand_model: Path | None, threshold: float,
-                    detail: Callable[[str], None] | None = None) -> ImageReport:
+                    detail: Callable[[str], None] | None = None,
+                    min_detection: float = PHOTO_MIN_CONFIDENCE) -> ImageReport:
     """Photos in label folders (one..thumbs_up, none; other folders such as `unscored` are skipped)."""
     if not folder.is_dir():
         raise DataError(f"{folder}: not a folder of label folders")
@@ -250,7 +269,7 @@ def evaluate_images(clf: Classifier, folder: Path, hand_model: Path | None, thre
         raise DataError(f"{folder}: no images in label folders ({', '.join(g.value for g in GestureLabel)})")
     truth, pred = [], []
     missed = 0
-    with _landmarker(hand_model) as lm:
+    with _landmarker(hand_model, min_detection) as lm:
         for label, path in scored:
             det = _detect_image(lm, path)
             if det is None:
@@ -273,7 +292,7 @@ class ImageReport(Report):
                    if t is GestureLabel.NONE and q in COMMAND_GESTURES)
 
 
-def _landmarker(hand_model: Path | None):
+def _landmarker(hand_model: Path | None, min_detection: float = 0.5):
     try:
         from services.handpose.landmarker import Landmarker, resolve_model_path
     except ImportError as e:  # the vision extra is not installed
@@ -282,7 +301,8 @@ def _landmarker(hand_model: Path | None):
         path = resolve_model_path(hand_model)
     except Exception as e:  # ModelMissingError: says how to fetch it
         raise DataError(str(e)) from None
-    return Landmarker(path, video=False, num_hands=1)
+    return Landmarker(path, video=False, num_hands=1, min_detection_confidence=min_detection,
+                      min_presence_confidence=min_detection)
 
 
 def _detect_image(lm, path: Path):
@@ -311,7 +331,7 @@ def eval_(argv: list[str]) -> int:
                         "(the default) or a file of Name=label lines")
     p.add_argument("--threshold", type=float, default=0.0, help="confidence below which a hand is none [default 0]")
     _model_arg(p)
-    _hand_model_arg(p)
+    _hand_model_arg(p, photos=True)
     ns = p.parse_args(argv)
     return _guard(_eval)(ns)
 
@@ -326,7 +346,7 @@ def _eval(ns: argparse.Namespace) -> int:
     elif ns.format == "omnirace-csv":
         rep = evaluate_omnirace(clf, ns.data, ns.threshold)
     else:
-        rep = evaluate_images(clf, ns.data, ns.hand_model, ns.threshold, detail=out)
+        rep = evaluate_images(clf, ns.data, ns.hand_model, ns.threshold, detail=out, min_detection=ns.min_detection)
     for line in rep.lines():
         out(line)
     if isinstance(rep, ImageReport):
@@ -348,7 +368,7 @@ def classify(argv: list[str]) -> int:
     p.add_argument("images", nargs="+", type=Path, help="image files")
     p.add_argument("--threshold", type=float, default=0.5, help="confidence below which a hand is none [default 0.5]")
     _model_arg(p)
-    _hand_model_arg(p)
+    _hand_model_arg(p, photos=True)
     ns = p.parse_args(argv)
     return _guard(_classify)(ns)
 
@@ -356,7 +376,7 @@ def classify(argv: list[str]) -> int:
 def _classify(ns: argparse.Namespace) -> int:
     clf = Classifier.load(ns.model)
     code = 0
-    with _landmarker(ns.hand_model) as lm:
+    with _landmarker(ns.hand_model, ns.min_detection) as lm:
         for path in ns.images:
             try:
                 det = _detect_image(lm, path)

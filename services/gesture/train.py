@@ -252,12 +252,27 @@ def model_card(res: TrainResult, cfg: TrainConfig, extra_sections: str = "") -> 
         "",
         "Plots: `training_curves.png`, `confusion_synthetic.png`.",
         "",
+        "## What the synthetic hands cover",
+        "",
+        "- People: overall size, palm width, finger and thumb lengths and every bone vary; right and left hands.",
+        "- Poses: any in-plane roll; the palm turned up to 140 degrees from the camera axis towards any side; and a "
+        "share of hands reaching towards the camera (fingers at the lens, palm down; every shape but `one` also "
+        "palm up): a pointing index then hangs below its knuckles and curled fingers look long, the view of most "
+        "real pointing hands the first model missed.",
+        "- Thumbs: a pointing hand's thumb tucked, along the index or hanging away (following a downward index); "
+        "`gun` only when the camera sees an L (thumb and index long, more than 60 degrees apart), and a pointing "
+        "hand never does; `thumbs_up` only as a fist seen from its side, the thumb across the wrist-to-knuckle "
+        "line within 45 degrees of up; the same fist facing the camera with the thumb along that line "
+        "(`thumb_along`) and a `call` held thumb up are `none`.",
+        "- MediaPipe's errors: per-landmark, per-finger and fingertip jitter scaled to the hand's size in the image.",
+        "",
         "## Limits",
         "",
         "- Only as good as the hand model: shapes, poses and MediaPipe's landmark errors are simulated, not learned "
-        "from people. Real rows that the simulation does not cover (a finger pointed straight at the camera, a palm "
-        "seen edge-on, a fist whose thumb MediaPipe places above the knuckles) are where it errs; record your own "
-        "rows (`omnirace gesture record`) and retrain with `--extra` to close the gap for your hand and camera.",
+        "from people. Real rows the simulation still misses (an open hand seen from its edge with the thumb drawn "
+        "across the palm, fists whose index knuckle MediaPipe draws as a short finger, frames caught between two "
+        "gestures) are where it errs; record your own rows (`omnirace gesture record`) and retrain with `--extra` "
+        "to close the gap for your hand and camera.",
         "- `one` and `five` are recognised at any in-plane roll (people point and open their hand at every angle); "
         "`thumbs_up` only with the thumb within about 45 degrees of up, so a thumb held down or sideways is `none`.",
         "- Handedness is used (left hands mirrored) but not needed: training mirrors half of every batch.",
