@@ -295,7 +295,11 @@ def test_arbiter_survives_fuzzed_hands_gestures_and_telemetry_and_never_exceeds_
         assert proc.proc.poll() is None
         got = list(commands.got)
     assert not commands.undecodable, commands.undecodable[:3]
-    assert len(got) > 20, "the arbiter stopped publishing during the fuzz"
+    # silence on the command key means failure: the steady stream must have gone on through the fuzz
+    stamps = sorted(c.header.stamps["arbiter"] for c in got)
+    assert len(stamps) > 10, "the arbiter stopped publishing during the fuzz"
+    gaps = [b - a for a, b in zip(stamps, stamps[1:], strict=False)]
+    assert max(gaps) < 0.3, f"the command stream paused {max(gaps):.2f} s during the fuzz"
     outside = [c for c in got if not _within(c.setpoint, lim)]
     assert not outside, f"{len(outside)} commands outside {lim}: {outside[:3]}"
     assert all(c.source is CommandSource.ARBITER and MIN_SPEED <= c.speed <= MAX_SPEED for c in got)
