@@ -13,6 +13,7 @@ import zenoh
 from common.bus import Bus, BusConfig, open_session
 from common.keys import Stream
 from common.messages import Gesture, LinkState
+from common.process import ServiceProcess
 from services.bench.flying import (
     G,
     Operator,
@@ -24,7 +25,7 @@ from services.bench.flying import (
     missing_models,
     practised_synth,
 )
-from services.bench.rig import Proc, Rig
+from services.bench.rig import Rig
 from services.pilot.core import REST
 
 RECONNECT_WITHIN_S = 2.0
@@ -136,12 +137,12 @@ def test_router_restarted_under_client_mode_services_they_reconnect_within_2_s(m
     endpoint = f"tcp/127.0.0.1:{port}"
     env = mesh.env(OMNIRACE_CONNECT=endpoint)
     router_args = ["router", "--listen", endpoint]
-    router = Proc("router", router_args, env, module="common.cli")
+    router = ServiceProcess("router", router_args, env, module="common.cli")
     procs = [router]
     try:
         router.wait_line("listening", 20)
         for name in ("gesture", "arbiter"):
-            procs.append(Proc(name, [], env))
+            procs.append(ServiceProcess(name, [], env))
         cfg = BusConfig(vehicle=mesh.vehicle, connect=(endpoint,))
         synth = practised_synth()
         with open_session(cfg, None) as session:
@@ -162,7 +163,7 @@ def test_router_restarted_under_client_mode_services_they_reconnect_within_2_s(m
                 with flow.cond:
                     during = [t for t, _ in flow.commands if t > t_dead + 0.1]
                 assert not during, "commands kept flowing without the router: the services are not its clients"
-                router = Proc("router", router_args, env, module="common.cli")
+                router = ServiceProcess("router", router_args, env, module="common.cli")
                 procs.append(router)
                 t_up = router.wait_line("listening", 20)
 

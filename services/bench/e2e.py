@@ -32,7 +32,7 @@ import numpy as np
 
 from common.messages import Command, Telemetry
 from services.bench.flying import SetpointWrite, arm_and_take_off, enter_control
-from services.bench.rig import LocalMesh, Rig
+from services.bench.rig import BenchMesh, Rig
 
 log = logging.getLogger("omnirace.bench.e2e")
 
@@ -180,7 +180,7 @@ def pipeline(frames_dir: Path, fps: float, min_confidence: float = 0.5, say=say)
     current gesture model the videos' open hand is `five` at 0.6-0.7, under the shipped 0.8, and a bench that
     hovers measures nothing.
     """
-    mesh = LocalMesh()
+    mesh = BenchMesh()
     grammar = bench_grammar(frames_dir.parent, min_confidence)
     rig = Rig(mesh, arbiter_args=(*ARBITER_ARGS, "--grammar", str(grammar)),
               gesture_args=("--gesture-threshold", f"{min_confidence:g}"))

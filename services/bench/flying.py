@@ -24,7 +24,7 @@ os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from common.bus import Bus
+from common.bus import Bus, find_free_port_base
 from common.keys import Stream
 from common.messages import (
     Action,
@@ -238,9 +238,7 @@ class SetpointWrite:
 
 
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return find_free_port_base(1)
 
 
 class MavlinkTap:

@@ -12,14 +12,13 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
-import socket
 import subprocess
 import sys
 import threading
 import time
 from collections.abc import Iterator
 
-from common.bus import NODE_SLOTS, Bus, BusConfig, open_session, wait_for_peers
+from common.bus import Bus, BusConfig, find_free_port_base, open_session, wait_for_peers
 from common.keys import Stream
 from common.messages import (
     Action,
@@ -37,28 +36,6 @@ from common.messages import (
 def out(text: str) -> None:
     sys.stdout.write(text + "\n")
     sys.stdout.flush()
-
-
-def _free_ports(span: int) -> int:
-    for _ in range(100):
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            base = s.getsockname()[1]
-        if base + span >= 65535:
-            continue
-        try:
-            socks = []
-            for p in range(base, base + span):
-                sk = socket.socket()
-                socks.append(sk)
-                sk.bind(("127.0.0.1", p))
-        except OSError:
-            continue
-        finally:
-            for sk in socks:
-                sk.close()
-        return base
-    raise RuntimeError("no free port range on loopback")
 
 
 @contextlib.contextmanager
@@ -133,8 +110,8 @@ def _status(session, cfg: BusConfig, service: str) -> ServiceStatus:
 
 
 def run(args: argparse.Namespace) -> int:
-    port_base = _free_ports(len(NODE_SLOTS))
-    mavlink_port = _free_ports(1)
+    port_base = find_free_port_base()
+    mavlink_port = find_free_port_base(1)
     vehicle = f"bench{os.getpid()}"
     cfg = BusConfig(vehicle=vehicle, port_base=port_base)
     env = dict(os.environ, OMNIRACE_PORT_BASE=str(port_base), OMNIRACE_VEHICLE=vehicle, OMNIRACE_LOG_LEVEL="WARNING")
