@@ -28,7 +28,7 @@ from mcap.writer import CompressionType, Writer
 from common.bus import BusConfig, declare_raw_publisher, schema_of, tool_session
 from common.config import ConfigError, add_arguments, from_namespace
 from common.keys import STREAMS, Keys, Stream, payload_for_key
-from common.messages import BY_SCHEMA, Message, MessageError, decode, json_schema
+from common.messages import BY_SCHEMA, Header, Message, MessageError, decode, encode, json_schema
 
 log = logging.getLogger("omnirace.record")
 MESSAGE_ENCODING = "msgpack"
@@ -168,6 +168,11 @@ def cmd_replay(argv: list[str]) -> int:
     p.add_argument("file", type=Path, help="an .mcap file written by omnirace record")
     p.add_argument("--speed", type=float, default=1.0, help="time scale (2 = twice as fast; 0 = as fast as possible)")
     p.add_argument("--keep-vehicle", action="store_true", help="publish on the recorded vehicle's keys instead of --vehicle's")
+    p.add_argument("--retime", action="store_true",
+                   help="shift every message's header times to now (the services drop old messages as stale; "
+                        "use this to feed a live pipeline)")
+    p.add_argument("--only", nargs="+", metavar="STREAM", choices=[s.value for s in Stream],
+                   help="replay only these streams (e.g. --only hand: feed a live pipeline the recorded operator)")
     ns = p.parse_args(argv)
     try:
         cfg = from_namespace(BusConfig, ns)
@@ -181,6 +186,8 @@ def cmd_replay(argv: list[str]) -> int:
         with tool_session(cfg) as session:
             t0_rec = t0_wall = None
             for rec in read(ns.file):
+                if ns.only and rec.key.rsplit("/", 1)[-1] not in ns.only:
+                    continue
                 key = rec.key if ns.keep_vehicle else retarget(rec.key, cfg.keys)
                 if key not in pubs:
                     pubs[key] = _publisher(session, key, rec.schema)
@@ -191,12 +198,30 @@ def cmd_replay(argv: list[str]) -> int:
                     delay = due - time.monotonic()
                     if delay > 0:
                         time.sleep(delay)
-                pubs[key].put(rec.payload)
+                payload = rec.payload
+                if ns.retime:
+                    payload = _retimed(rec, time.time() - rec.log_time_ns / 1e9)
+                pubs[key].put(payload)
                 n += 1
     except KeyboardInterrupt:
         pass
     sys.stderr.write(f"replayed {n} messages from {ns.file}\n")
     return 0
+
+
+def _retimed(rec: Recorded, shift_s: float) -> bytes:
+    """The payload with its header times moved by `shift_s`; a payload that does not decode stays as it was."""
+    msg_type = BY_SCHEMA.get(rec.schema or "") or payload_for_key(rec.key)
+    if msg_type is None:
+        return rec.payload
+    try:
+        msg = decode(rec.payload, msg_type)
+    except MessageError:
+        return rec.payload
+    h = msg.header
+    msg.header = Header(version=h.version, seq=h.seq, capture_time=h.capture_time + shift_s,
+                        stamps={k: v + shift_s for k, v in h.stamps.items()})
+    return encode(msg)
 
 
 def _publisher(session: zenoh.Session, key: str, schema: str | None) -> Any:

@@ -1,0 +1,107 @@
+"""A recorded flight replayed into a fresh pipeline gives the same gestures and the same commands."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import threading
+
+import pytest
+
+from common.keys import Stream
+from common.messages import Action, Command, Gesture
+from common.process import LocalMesh
+from common.record import read_messages
+from services.bench.flying import arm_and_take_off, enter_control, missing_models
+from services.bench.rig import Rig
+from services.pilot.core import REST
+from tests.support import REPO
+
+pytestmark = pytest.mark.slow
+
+
+def record(mesh: LocalMesh, out, keyexpr: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "common.cli", "record", keyexpr, "--out", str(out)],
+                            env=mesh.env(), cwd=REPO, stderr=subprocess.PIPE, text=True)
+
+
+def stop(rec: subprocess.Popen) -> None:
+    rec.send_signal(signal.SIGINT)  # the recorder closes its file
+    rec.wait(20)
+
+
+def recorder_ready(mesh: LocalMesh) -> None:
+    """The recorder subscribes to everything of the vehicle: a key only it matches tells when it listens."""
+    with mesh.session() as s:
+        pub = s.declare_publisher(mesh.cfg.keys.alive("recorder-probe"))
+        ready = threading.Event()
+        pub.declare_matching_listener(lambda st: ready.set() if st.matching else None)
+        assert pub.matching_status.matching or ready.wait(20), "the recorder never subscribed"
+
+
+def held(labels: list[str], frames: int = 3) -> list[str]:
+    """The gestures held for at least `frames` classified hands in a row (a one-frame flicker between two
+    gestures may fall on a hand the latest-only stream skipped in one run and not in the other)."""
+    out: list[str] = []
+    run = 0
+    for i, label in enumerate(labels):
+        run = run + 1 if i and labels[i - 1] == label else 1
+        if run == frames and (not out or out[-1] != label):
+            out.append(label)
+    return out
+
+
+def outputs(path) -> tuple[list[str], list[str], list[str]]:
+    """The gestures held, in order; the discrete actions in order; the arbiter's states in order."""
+    gestures = [m for _, _, m in read_messages(path, Stream.GESTURE) if isinstance(m, Gesture)]
+    labels = held([g.label.value for g in sorted(gestures, key=lambda g: g.header.capture_time)])
+    actions: list[str] = []
+    states: list[str] = []
+    last_id = None
+    for _, _, c in read_messages(path, Stream.COMMAND):
+        assert isinstance(c, Command)
+        if c.action is not Action.NONE and c.command_id != last_id:
+            actions.append(c.action.value)
+            last_id = c.command_id
+        if not states or states[-1] != c.state:
+            states.append(c.state)
+    return labels, actions, states
+
+
+def test_replaying_the_operator_gives_the_same_gesture_and_command_sequence(mesh, tmp_path):
+    if missing := missing_models():
+        pytest.skip(missing)
+    first = tmp_path / "flight.mcap"
+    rig = Rig(mesh, arbiter_args=("--takeoff-height", "1.0"))
+    rig.start_core()
+    rec = record(mesh, first, "**")
+    recorder_ready(mesh)
+    with rig.flying() as (op, watch):
+        arm_and_take_off(op, watch, height=1.0)
+        enter_control(op, watch)
+        op.show(REST, 1.0)
+    stop(rec)
+    mesh.close()
+
+    # a fresh pipeline (new sim, flightlink, gesture, arbiter) fed only the recorded hands
+    again = LocalMesh("test", cwd=str(REPO))
+    second = tmp_path / "replayed.mcap"
+    try:
+        rig2 = Rig(again, arbiter_args=("--takeoff-height", "1.0"))
+        rig2.start_core()
+        rec2 = record(again, second, "**")
+        recorder_ready(again)
+        out = subprocess.run([sys.executable, "-m", "common.cli", "replay", str(first), "--only", "hand", "--retime"],
+                             env=again.env(), cwd=REPO, capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0, out.stderr
+        stop(rec2)
+    finally:
+        again.close()
+
+    labels1, actions1, states1 = outputs(first)
+    labels2, actions2, states2 = outputs(second)
+    assert {"okay", "thumbs_up", "one", "rock"} <= set(labels1), labels1
+    assert labels2 == labels1
+    assert actions1 == actions2 and {"arm", "takeoff"} <= set(actions1), (actions1, actions2)
+    assert "CONTROL" in states1 and states2 == states1, (states1, states2)
