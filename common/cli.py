@@ -85,11 +85,6 @@ def _bus_config(p: argparse.ArgumentParser, ns: argparse.Namespace) -> BusConfig
         p.exit(2, f"{p.prog}: bad config: {e}\n")
 
 
-def _resolve_key(keys: Keys, expr: str) -> str:
-    """`hand`, `**`, `status/*` are relative to the vehicle; a full `omnirace/...` expression passes through."""
-    return expr if expr.startswith("omnirace/") or expr.startswith("@") else f"{keys.prefix}/{expr}"
-
-
 def describe_sample(key: str, payload: bytes, schema: str | None) -> dict[str, Any]:
     """One JSON-ready record of a sample: decoded when possible, a marker with its size when not."""
     msg_type = BY_SCHEMA.get(schema or "") or payload_for_key(key)
@@ -114,7 +109,7 @@ def cmd_spy(argv: list[str]) -> int:
     p.add_argument("--timeout", type=float, default=0.0, help="stop after S seconds (default: run until Ctrl-C)")
     ns = p.parse_args(argv)
     cfg = _bus_config(p, ns)
-    key = _resolve_key(cfg.keys, ns.keyexpr)
+    key = cfg.keys.resolve(ns.keyexpr)
     samples: queue.Queue = queue.Queue(maxsize=1000)
 
     def on_sample(sample: Any) -> None:

@@ -122,6 +122,18 @@ class Keys:
     def everything(self) -> str:
         return f"{self.prefix}/**"
 
+    def resolve(self, expr: str) -> str:
+        """A key expression from a user: `hand`, `**`, `status/*` are relative to this vehicle; a full
+        `omnirace/...` expression (or Zenoh's admin space `@/...`) passes through."""
+        return expr if expr.startswith(f"{ROOT}/") or expr.startswith("@") else f"{self.prefix}/{expr}"
+
+    def retarget(self, key: str) -> str:
+        """The same key for this vehicle: omnirace/<any>/rest -> omnirace/<vehicle>/rest."""
+        parts = key.split("/")
+        if len(parts) >= 3 and parts[0] == ROOT:
+            return "/".join([ROOT, self.vehicle, *parts[2:]])
+        return key
+
     def parse(self, key: str) -> tuple[str, str | None]:
         """('stream'|'alive'|'status'|'other', stream or service name) for a key of this vehicle."""
         parts = key.split("/")

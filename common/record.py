@@ -27,7 +27,7 @@ from mcap.writer import CompressionType, Writer
 
 from common.bus import BusConfig, declare_raw_publisher, schema_of, tool_session
 from common.config import ConfigError, add_arguments, from_namespace
-from common.keys import STREAMS, Keys, Stream, payload_for_key
+from common.keys import STREAMS, Stream, payload_for_key
 from common.messages import BY_SCHEMA, Header, Message, MessageError, decode, encode, json_schema
 
 log = logging.getLogger("omnirace.record")
@@ -104,14 +104,6 @@ def read_messages(path: Path, stream: Stream | None = None) -> Iterator[tuple[fl
             continue
 
 
-def retarget(key: str, keys: Keys) -> str:
-    """The same key for another vehicle: omnirace/<any>/rest -> omnirace/<vehicle>/rest."""
-    parts = key.split("/")
-    if len(parts) >= 3 and parts[0] == "omnirace":
-        return "/".join([parts[0], keys.vehicle, *parts[2:]])
-    return key
-
-
 def _bus(prog: str, description: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description=description)
     add_arguments(p, BusConfig)
@@ -130,7 +122,7 @@ def cmd_record(argv: list[str]) -> int:
         cfg = from_namespace(BusConfig, ns)
     except ConfigError as e:
         p.exit(2, f"omnirace record: bad config: {e}\n")
-    key = ns.keyexpr if ns.keyexpr.startswith("omnirace/") else f"{cfg.keys.prefix}/{ns.keyexpr}"
+    key = cfg.keys.resolve(ns.keyexpr)
     ns.out.parent.mkdir(parents=True, exist_ok=True)
     q: queue.Queue[Recorded] = queue.Queue()  # unbounded on purpose: a recorder keeps everything
 
@@ -188,7 +180,7 @@ def cmd_replay(argv: list[str]) -> int:
             for rec in read(ns.file):
                 if ns.only and rec.key.rsplit("/", 1)[-1] not in ns.only:
                     continue
-                key = rec.key if ns.keep_vehicle else retarget(rec.key, cfg.keys)
+                key = rec.key if ns.keep_vehicle else cfg.keys.retarget(rec.key)
                 if key not in pubs:
                     pubs[key] = _publisher(session, key, rec.schema)
                 if t0_rec is None:

@@ -163,3 +163,12 @@ def test_schemas_directory_is_up_to_date():
     stale = [n for n in files if on_disk.get(n) != files[n]]
     assert not stale, f"schemas/ is out of date for {stale}: run `omnirace schemas --write`"
     assert set(on_disk) == set(files), f"files in schemas/ not generated from the structs: {set(on_disk) - set(files)}"
+
+
+def test_user_key_expressions_resolve_relative_to_the_vehicle():
+    keys = Keys("d2")
+    assert keys.resolve("hand") == "omnirace/d2/hand"
+    assert keys.resolve("**") == "omnirace/d2/**"
+    assert keys.resolve("omnirace/*/command") == "omnirace/*/command"
+    assert keys.retarget("omnirace/d1/status/arbiter") == "omnirace/d2/status/arbiter"
+    assert keys.retarget("other/d1/x") == "other/d1/x"
