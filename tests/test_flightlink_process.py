@@ -18,7 +18,6 @@ from pathlib import Path
 import pytest
 
 from common.bus import Bus
-from common.keys import Stream
 from common.messages import (
     Action,
     Command,
@@ -29,8 +28,8 @@ from common.messages import (
     Setpoint,
     Telemetry,
     decode,
-    new_header,
 )
+from services.flightlink.console import Console
 from tests.support import REPO, Mesh
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -48,38 +47,28 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-class Pilot:
-    """A test's console: publishes Command like the arbiter or a console, and waits on Telemetry."""
+class Pilot(Console):
+    """A test's console on the product's own Console: keeps every Telemetry, and its helpers assert."""
 
     def __init__(self, bus: Bus, source: CommandSource = CommandSource.CONSOLE):
-        self.pub = bus.publisher(Stream.COMMAND)
-        self.source = source
-        self.tele: Telemetry | None = None
         self.history: list[Telemetry] = []
-        self.cond = threading.Condition()
-        self.seq = 0
-        bus.subscribe(Stream.TELEMETRY, self._on)
+        super().__init__(bus, source)
 
-    def _on(self, t: Telemetry) -> None:
-        with self.cond:
-            self.tele = t
+    def _on_telemetry(self, t: Telemetry) -> None:
+        with self.changed:
             self.history.append(t)
-            self.cond.notify_all()
+        super()._on_telemetry(t)
 
-    def until(self, what: str, pred: Callable[[Telemetry], bool], timeout: float) -> Telemetry:
-        deadline = time.monotonic() + timeout
-        with self.cond:
-            while self.tele is None or not pred(self.tele):
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise AssertionError(f"timed out waiting for {what}; last telemetry: {self.tele}")
-                self.cond.wait(left)
-            return self.tele
+    @property
+    def tele(self) -> Telemetry | None:
+        return self.telemetry
+
+    @property
+    def cond(self) -> threading.Condition:
+        return self.changed
 
     def command(self, action: Action = Action.NONE, command_id: int = 0, **kw) -> Command:
-        self.seq += 1
-        return Command(header=new_header("test", self.seq), source=self.source, action=action,
-                       command_id=command_id, **kw)
+        return super().command(action, command_id, **kw)
 
     def do(self, action: Action, timeout: float = 20.0, **kw) -> Outcome:
         """Send a discrete action at 20 Hz until its outcome shows in Telemetry."""

@@ -14,28 +14,18 @@ import contextlib
 import os
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 
 from common.bus import Bus, BusConfig, find_free_port_base, open_session, wait_for_peers
-from common.keys import Stream
+from common.cli import query_status
 from common.messages import (
     Action,
-    Command,
     CommandSource,
     LinkState,
-    ServiceStatus,
     Setpoint,
-    Telemetry,
-    decode,
-    new_header,
 )
-
-
-def out(text: str) -> None:
-    sys.stdout.write(text + "\n")
-    sys.stdout.flush()
+from services.flightlink.console import Console, out
 
 
 @contextlib.contextmanager
@@ -59,54 +49,19 @@ def _processes(args: argparse.Namespace, env: dict[str, str], mavlink_port: int)
                 p.kill()
 
 
-class _Client:
-    def __init__(self, bus: Bus):
-        self.pub = bus.publisher(Stream.COMMAND)
-        self.tele: Telemetry | None = None
-        self.cond = threading.Condition()
-        self.seq = 0
-        bus.subscribe(Stream.TELEMETRY, self._on)
-
-    def _on(self, t: Telemetry) -> None:
-        with self.cond:
-            self.tele = t
-            self.cond.notify_all()
-
-    def until(self, what: str, pred, timeout: float) -> Telemetry:
-        deadline = time.monotonic() + timeout
-        with self.cond:
-            while self.tele is None or not pred(self.tele):
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise RuntimeError(f"timed out waiting for {what} (last telemetry: {self.tele})")
-                self.cond.wait(left)
-            return self.tele
-
-    def command(self, **kw) -> Command:
-        self.seq += 1
-        return Command(header=new_header("bench", self.seq), source=CommandSource.ARBITER, **kw)
-
-    def do(self, action: Action, command_id: int, timeout: float = 20.0, **kw) -> None:
-        cmd = self.command(action=action, command_id=command_id, **kw)
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            self.pub.put(cmd)
-            with self.cond:
-                self.cond.wait(0.05)
-                t = self.tele
-            for o in t.outcomes if t else []:
-                if o.command_id == command_id and o.source is CommandSource.ARBITER:
-                    if not o.ok:
-                        raise RuntimeError(f"{action.value} refused: {o.message}")
-                    return
+def _do(console: Console, action: Action, command_id: int, **fields: object) -> None:
+    outcome = console.run_discrete(console.command(action, command_id, **fields), time.monotonic() + 20.0)
+    if outcome is None:
         raise RuntimeError(f"no outcome for {action.value}")
+    if not outcome.ok:
+        raise RuntimeError(f"{action.value} refused: {outcome.message}")
 
 
-def _status(session, cfg: BusConfig, service: str) -> ServiceStatus:
-    for r in session.get(cfg.keys.status(service), timeout=3.0):
-        if r.ok is not None:
-            return decode(r.ok.payload.to_bytes(), ServiceStatus)
-    raise RuntimeError(f"no status from {service}")
+def _details(session, cfg: BusConfig, service: str) -> dict:
+    status = query_status(session, cfg.keys, service, timeout=3.0)
+    if isinstance(status, str):
+        raise RuntimeError(f"no status from {service}: {status}")
+    return status.details
 
 
 def run(args: argparse.Namespace) -> int:
@@ -117,10 +72,11 @@ def run(args: argparse.Namespace) -> int:
     env = dict(os.environ, OMNIRACE_PORT_BASE=str(port_base), OMNIRACE_VEHICLE=vehicle, OMNIRACE_LOG_LEVEL="WARNING")
     with _processes(args, env, mavlink_port), open_session(cfg, None) as session:
         wait_for_peers(session, 10.0)
-        client = _Client(Bus(session, cfg))
+        # the arbiter's source, as the pipeline would send it (a console would keep priority for seconds)
+        client = Console(Bus(session, cfg), source=CommandSource.ARBITER)
         client.until("the autopilot link", lambda t: t.link is LinkState.CONNECTED and t.has_position, 30)
-        client.do(Action.ARM, 1)
-        client.do(Action.TAKEOFF, 2, height=1.0)
+        _do(client, Action.ARM, 1)
+        _do(client, Action.TAKEOFF, 2, height=1.0)
         client.until("flying", lambda t: t.airborne, 10)
         out(f"flightlink bench: control={args.control}, {args.rate:.0f} Hz Commands for {args.seconds:.0f} s "
             f"(own sim + flightlink processes, loopback)")
@@ -130,12 +86,12 @@ def run(args: argparse.Namespace) -> int:
         sent = 0
         while time.monotonic() < end:
             # a small alternating demand keeps every Command a fresh set-point
-            client.pub.put(client.command(setpoint=Setpoint(forward=0.2 if sent % 2 else 0.1)))
+            client.pub.put(client.command(Action.NONE, 0, setpoint=Setpoint(forward=0.2 if sent % 2 else 0.1)))
             sent += 1
             next_t += period
             time.sleep(max(0.0, next_t - time.monotonic()))
-        fl = _status(session, cfg, "flightlink").details
-        sim = _status(session, cfg, "sim").details
+        fl = _details(session, cfg, "flightlink")
+        sim = _details(session, cfg, "sim")
     lat = fl.get("cmd_to_mavlink_ms", {})
     wr = fl.get("setpoint_interval_ms", {})
     rx = sim.get("setpoints_received", {})

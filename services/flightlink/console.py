@@ -15,6 +15,7 @@ import random
 import sys
 import threading
 import time
+from collections.abc import Callable
 
 from common.bus import Bus, BusConfig, tool_session
 from common.config import ConfigError, add_arguments, from_namespace
@@ -57,8 +58,11 @@ def out(text: str) -> None:
 
 
 class Console:
-    def __init__(self, bus: Bus):
+    """Publishes Command as one source (the operator console by default) and follows Telemetry."""
+
+    def __init__(self, bus: Bus, source: CommandSource = CommandSource.CONSOLE):
         self.bus = bus
+        self.source = source
         self.pub = bus.publisher(Stream.COMMAND)
         self.telemetry: Telemetry | None = None
         self.got_telemetry = threading.Event()
@@ -74,15 +78,26 @@ class Console:
 
     def command(self, action: Action, command_id: int, **fields: object) -> Command:
         self.seq += 1
-        return Command(header=new_header("console", self.seq), source=CommandSource.CONSOLE, action=action,
+        return Command(header=new_header(self.source.value, self.seq), source=self.source, action=action,
                        command_id=command_id, **fields)
+
+    def until(self, what: str, pred: Callable[[Telemetry], bool], timeout: float) -> Telemetry:
+        """Wait until the latest Telemetry satisfies `pred`; TimeoutError saying what did not happen."""
+        deadline = time.monotonic() + timeout
+        with self.changed:
+            while self.telemetry is None or not pred(self.telemetry):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError(f"timed out waiting for {what} (last telemetry: {self.telemetry})")
+                self.changed.wait(left)
+            return self.telemetry
 
     def outcome_of(self, command_id: int) -> Outcome | None:
         t = self.telemetry
         if t is None:
             return None
         for o in reversed(t.outcomes):
-            if o.command_id == command_id and o.source is CommandSource.CONSOLE:
+            if o.command_id == command_id and o.source is self.source:
                 return o
         return None
 
