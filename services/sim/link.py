@@ -99,6 +99,15 @@ class TcpServer:
         watched = [self.sock] + ([self.client] if self.client else [])
         ready, _, _ = select.select(watched, [], [], max(0.0, timeout))
         data = b""
+        # the current client first: when it has just left and a new one knocks in the same round, the new one
+        # must find the place free (a restarted flightlink reconnecting), not be refused as a second client
+        if self.client is not None and self.client in ready:
+            try:
+                data = self.client.recv(65536)
+            except OSError:
+                data = b""
+            if not data:
+                self._drop()
         if self.sock in ready:
             conn, addr = self.sock.accept()
             if self.client is None:
@@ -110,13 +119,6 @@ class TcpServer:
             else:
                 log.warning("refusing a second client from %s:%d (one at a time)", *addr)
                 conn.close()
-        if self.client is not None and self.client in ready:
-            try:
-                data = self.client.recv(65536)
-            except OSError:
-                data = b""
-            if not data:
-                self._drop()
         return data
 
     def _drop(self) -> None:
