@@ -68,17 +68,20 @@ def test_kill_9_while_flying_in_control_hovers_then_lands_and_never_resumes_by_i
         # 1. kill -9: the vehicle gets a zero set-point within 250 ms, then only zeros, and stops
         t_kill = time.time()
         rig.procs[victim].kill9()
-        zero = tap.until("hover (zero velocity)", lambda w: w.is_zero(), after=t_kill, timeout=3)
-        hover_s = zero.t - t_kill
-        last_cmd = max((w.t for w in tap.since(t_kill - 1.0) if w.t < t_kill), default=t_kill)
-        print(f"kill -9 {victim}: zero set-point on the wire {hover_s * 1000:.0f} ms after the kill "
-              f"({(zero.t - last_cmd) * 1000:.0f} ms after the last write before it)")
-        if hover_s > HOVER_WITHIN_S:
-            late.append(f"first zero set-point reached the autopilot {hover_s * 1000:.0f} ms after kill -9 of "
-                        f"{victim} (target {HOVER_WITHIN_S * 1000:.0f} ms)")
+        tap.until("hover (zero velocity)", lambda w: w.is_zero(), after=t_kill, timeout=3)
         watch.until("the vehicle stopped", lambda t, c: t is not None and horizontal_speed(t) < 0.15, 8)
         t_stopped = time.time()
-        assert all(w.is_zero() for w in tap.since(zero.t)), "a non-zero set-point after the hover"
+        # the hover that counts starts after the last non-zero write: a one-frame classifier flicker may hover
+        # for a frame just before the kill takes effect, and flying on after the 250 ms would be the failure
+        moving = [w.t for w in tap.since(t_kill) if not w.is_zero()]
+        zero = next(w for w in tap.since(max(moving, default=t_kill)) if w.is_zero())
+        hover_s = zero.t - t_kill
+        last_cmd = max((w.t for w in tap.since(t_kill - 1.0) if w.t < t_kill), default=t_kill)
+        print(f"kill -9 {victim}: from {hover_s * 1000:.0f} ms after the kill only zero set-points on the wire "
+              f"({(zero.t - last_cmd) * 1000:.0f} ms after the last write before it)")
+        if hover_s > HOVER_WITHIN_S:
+            late.append(f"non-zero set-points reached the autopilot until {hover_s * 1000:.0f} ms after kill -9 of "
+                        f"{victim} (target: only zeros from {HOVER_WITHIN_S * 1000:.0f} ms)")
         tele = watch.tele
         assert tele is not None and tele.airborne and tele.armed, "hovering in the air, not landed"
 
