@@ -48,6 +48,7 @@ services:
   handpose:
     <<: *vision
     command: ["handpose"]
+    # the models run on LiteRT with one thread per core; OMNIRACE_LANDMARK_MODEL=lite halves the time per frame
     environment: *env
 
   gesture:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import random
 import socket
 import threading
 import time
@@ -121,14 +122,28 @@ def zenoh_config(cfg: BusConfig, node: str | None) -> zenoh.Config:
     return conf
 
 
+def _ephemeral_ports() -> tuple[int, int]:
+    """The kernel's range for outgoing connections' local ports (Linux), or the IANA default."""
+    try:
+        lo, hi = (int(v) for v in Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
+        return lo, hi
+    except (OSError, ValueError):
+        return 49152, 65535
+
+
 def find_free_port_base(span: int = MESH_SIZE) -> int:
-    """A run of `span` free loopback TCP ports, so a private mesh (tests, benchmarks) never joins another one."""
+    """A run of `span` free loopback TCP ports, so a private mesh (tests, benchmarks) never joins another one.
+
+    The run lies outside the ephemeral range: the mesh's own peers connect to each other from ephemeral ports,
+    and one of those taking a listener's port between this check and the service's start fails the start.
+    """
+    lo, hi = _ephemeral_ports()
+    ranges = [(10000, lo - span)] if lo - span > 10000 else []
+    ranges.append((hi + 1, 65535 - span))
+    rng = random.Random()
     for _ in range(200):
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            base = s.getsockname()[1]
-        if base + span >= 65535:
-            continue
+        a, b = rng.choice([r for r in ranges if r[1] > r[0]] or [(10000, 65535 - span)])
+        base = rng.randrange(a, b)
         try:
             for port in range(base, base + span):
                 with socket.socket() as s:

@@ -160,7 +160,9 @@ MAX_ARRAY_BYTES = 64 * 1024 * 1024
 class Array(msgspec.Struct, kw_only=True):
     """An n-d array as raw little-endian bytes."""
 
-    data: bytes
+    # decoded: a view on the payload (msgspec fills a memoryview without copying, a megabyte saved per 848x480
+    # frame); built with `Array.of`: bytes. Both encode alike.
+    data: memoryview
     shape: list[int]
     dtype: str
 
@@ -280,7 +282,7 @@ class Frame(Message):
     height: int
     color_format: ColorFormat
     color: Array | None = None  # uint8 HxWx3 BGR, when color_format is bgr8
-    jpeg: bytes | None = None  # when color_format is jpeg
+    jpeg: memoryview | None = None  # when color_format is jpeg (a view on the payload when decoded, like Array)
     depth: Array | None = None  # uint16 HxW, depth units; 0 = unknown
     depth_scale: float = 0.001  # metres per depth unit
     intrinsics: Intrinsics | None = None

@@ -19,4 +19,5 @@ RUN apt-get update \
  && rm -rf /var/lib/apt/lists/*
 RUN pip install '.[vision,realsense]'
 ENV OMNIRACE_MODEL_DIR=/models
-RUN omnirace models fetch
+# both landmark models: handpose takes full unless OMNIRACE_LANDMARK_MODEL=lite (about half the time per frame)
+RUN omnirace models fetch && omnirace models fetch --lite

@@ -265,3 +265,15 @@ def test_zenoh_configuration_modes():
     client = zenoh_config(BusConfig(connect=("tcp/10.1.2.3:7447",)), "arbiter")
     assert json.loads(client.get_json("mode")) == "client"
     assert json.loads(client.get_json("connect/endpoints")) == ["tcp/10.1.2.3:7447"]
+
+
+def test_private_mesh_ports_avoid_the_ephemeral_range():
+    """A mesh's peers dial each other from ephemeral ports; a listener port inside that range can be taken
+    between the check and the service's start (seen as 'Address already in use' in a benchmark)."""
+    from common.bus import MESH_SIZE, _ephemeral_ports, find_free_port_base
+
+    lo, hi = _ephemeral_ports()
+    for _ in range(20):
+        base = find_free_port_base()
+        assert base + MESH_SIZE <= lo or base > hi, (base, lo, hi)
+        assert base >= 1024 and base + MESH_SIZE <= 65535

@@ -14,18 +14,6 @@ from services.gesture.datasets import read_omnirace_csv
 from services.gesture.tools import classify, eval_, record
 
 
-@pytest.fixture(scope="module")
-def hand_model() -> Path:
-    try:
-        from services.handpose.landmarker import resolve_model_path
-    except ImportError as e:
-        pytest.skip(f"handpose landmarker not importable: {e}")
-    try:
-        return resolve_model_path(None)
-    except Exception as e:
-        pytest.skip(f"no MediaPipe hand model ({e}); run `omnirace models fetch`")
-
-
 @pytest.fixture(scope="module", autouse=True)
 def weights() -> None:
     if not DEFAULT_WEIGHTS.is_file():

@@ -17,18 +17,9 @@ from services.handpose.models import (
     FetchError,
     ModelMissingError,
     build_bundle,
-    ensure_model,
     resolve_model_path,
 )
 from tests.support import REPO, Mesh
-
-
-@pytest.fixture(scope="session")
-def hand_model() -> Path:
-    try:
-        return ensure_model()
-    except (FetchError, OSError) as e:
-        pytest.skip(f"no hand model and `omnirace models fetch` failed: {e}")
 
 
 def fake_wheel(path: Path, members: dict[str, bytes]) -> Path:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import subprocess
 import sys
@@ -10,10 +11,10 @@ import threading
 import pytest
 
 from common.keys import Stream
-from common.messages import Action, Command, Gesture
+from common.messages import Action, Command, Gesture, MessageError, Telemetry, decode
 from common.process import LocalMesh
 from common.record import read_messages
-from services.bench.flying import arm_and_take_off, enter_control, missing_models
+from services.bench.flying import arm_and_take_off, enter_control, link_ready, missing_models
 from services.bench.rig import Rig
 from services.pilot.core import REST
 from tests.support import REPO
@@ -69,6 +70,29 @@ def outputs(path) -> tuple[list[str], list[str], list[str]]:
     return labels, actions, states
 
 
+def wait_vehicle_ready(mesh: LocalMesh, timeout: float = 30.0) -> None:
+    """The first flight began once flightlink had the link and a position estimate: so does the replay."""
+    ready = threading.Event()
+
+    def on_telemetry(sample) -> None:
+        with contextlib.suppress(MessageError):
+            if link_ready(decode(sample.payload.to_bytes(), Telemetry), None):
+                ready.set()
+
+    with mesh.session() as s:
+        s.declare_subscriber(mesh.cfg.keys.stream(Stream.TELEMETRY), on_telemetry)
+        assert ready.wait(timeout), "the fresh vehicle never had a link and a position estimate"
+
+
+def notes(path) -> list[str]:
+    """The arbiter's distinct notes, in order (what it said when it refused something)."""
+    out: list[str] = []
+    for _, _, c in read_messages(path, Stream.COMMAND):
+        if isinstance(c, Command) and (not out or out[-1] != f"{c.state}: {c.note}"):
+            out.append(f"{c.state}: {c.note}")
+    return out
+
+
 def test_replaying_the_operator_gives_the_same_gesture_and_command_sequence(mesh, tmp_path):
     if missing := missing_models():
         pytest.skip(missing)
@@ -78,7 +102,8 @@ def test_replaying_the_operator_gives_the_same_gesture_and_command_sequence(mesh
     rec = record(mesh, first, "**")
     recorder_ready(mesh)
     with rig.flying() as (op, watch):
-        arm_and_take_off(op, watch, height=1.0)
+        # a rest after arming: the replay is open loop and its fresh vehicle may arm later on a loaded machine
+        arm_and_take_off(op, watch, height=1.0, settle_s=2.0)
         enter_control(op, watch)
         op.show(REST, 1.0)
     stop(rec)
@@ -90,6 +115,7 @@ def test_replaying_the_operator_gives_the_same_gesture_and_command_sequence(mesh
     try:
         rig2 = Rig(again, arbiter_args=("--takeoff-height", "1.0"))
         rig2.start_core()
+        wait_vehicle_ready(again)
         rec2 = record(again, second, "**")
         recorder_ready(again)
         out = subprocess.run([sys.executable, "-m", "common.cli", "replay", str(first), "--only", "hand", "--retime"],
@@ -103,7 +129,7 @@ def test_replaying_the_operator_gives_the_same_gesture_and_command_sequence(mesh
     labels2, actions2, states2 = outputs(second)
     assert {"okay", "thumbs_up", "one", "rock"} <= set(labels1), labels1
     assert labels2 == labels1
-    assert actions1 == actions2 and {"arm", "takeoff"} <= set(actions1), (actions1, actions2)
+    assert actions1 == actions2 and {"arm", "takeoff"} <= set(actions1), (actions1, actions2, notes(second))
     # the replayed operator is open loop: the same gestures at the same times, but a fresh simulator may take
     # off a little later, so a CONTROL request that came early is refused this time; up to that point the
     # arbiter must go through exactly the same states

@@ -72,7 +72,9 @@ def fmt(s: dict[str, float]) -> str:
 
 
 def extract_frames(video: Path, out: Path, limit: int = 0) -> int:
-    """The video's frames as PNG files (lossless) for capture's image-folder source at any rate."""
+    """The video's frames as BMP files for capture's image-folder source at any rate: lossless like PNG, but
+    decoded in about 1 ms instead of 8 (at 848x480 here), so capture's reading of the next frame does not
+    take a core from handpose the way a storage format would and a camera does not."""
     import cv2
 
     cap = cv2.VideoCapture(str(video))
@@ -81,7 +83,7 @@ def extract_frames(video: Path, out: Path, limit: int = 0) -> int:
         ok, img = cap.read()
         if not ok or (limit and n >= limit):
             break
-        cv2.imwrite(str(out / f"{n:05d}.png"), img)
+        cv2.imwrite(str(out / f"{n:05d}.bmp"), img)
         n += 1
     cap.release()
     if n == 0:
@@ -139,8 +141,19 @@ class PipelineResult:
     commands: int
     statuses: dict[str, Any] = field(default_factory=dict)
     rss_mb: dict[str, list[tuple[float, float]]] = field(default_factory=dict)
+    cpu: dict[str, float] = field(default_factory=dict)  # share of one core each service used while measured
     vehicle: str = ""
     load: float = float("nan")  # the machine's 1-minute load average at the end of the run
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far, seconds (Linux /proc)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return float("nan")
 
 
 def rss_mb(pid: int) -> float:
@@ -210,6 +223,7 @@ def measure(rig: Rig, watch: Any, seconds: float, sample_every: float = 5.0, say
     t0 = time.time()
     rss: dict[str, list[tuple[float, float]]] = {s: [] for s in SERVICES}
     pub0 = _published(rig, "capture")
+    cpu0 = {s: cpu_seconds(rig.procs[s].proc.pid) for s in SERVICES}
     next_sample = 0.0
     while (now := time.time()) < t0 + seconds:
         if now >= next_sample:
@@ -220,6 +234,7 @@ def measure(rig: Rig, watch: Any, seconds: float, sample_every: float = 5.0, say
                 say(f"  {now - t0:5.0f} s: " + "  ".join(f"{s} {rss[s][-1][1]:.0f} MB" for s in SERVICES))
         time.sleep(min(0.5, max(0.0, t0 + seconds - now)))
     t1 = time.time()
+    cpu = {s: (cpu_seconds(rig.procs[s].proc.pid) - cpu0[s]) / (t1 - t0) for s in SERVICES}
     for s in SERVICES:
         rss[s].append((t1 - t0, rss_mb(rig.procs[s].proc.pid)))
     pub1 = _published(rig, "capture")
@@ -234,7 +249,8 @@ def measure(rig: Rig, watch: Any, seconds: float, sample_every: float = 5.0, say
     tele: Telemetry | None = watch.tele
     vehicle = (f"armed={tele.armed} mode={tele.mode} airborne={tele.airborne} altitude={-tele.position_ned[2]:.1f} m"
                if tele is not None else "no telemetry")
-    return PipelineResult(traces, t1 - t0, pub1 - pub0, len(cmds), statuses, rss, vehicle, os.getloadavg()[0])
+    return PipelineResult(traces, t1 - t0, pub1 - pub0, len(cmds), statuses=statuses, rss_mb=rss, cpu=cpu,
+                          vehicle=vehicle, load=os.getloadavg()[0])
 
 
 def _published(rig: Rig, service: str) -> int:
@@ -246,8 +262,8 @@ def _published(rig: Rig, service: str) -> int:
 # the single-process baseline
 
 
-class _SocketFile:
-    """What pymavlink's MAVLink object writes to: one TCP socket to a sink that drains it."""
+class _Drain:
+    """A TCP server that reads and discards what one client sends: the autopilot end of the baseline's link."""
 
     def __init__(self) -> None:
         import socket
@@ -256,28 +272,45 @@ class _SocketFile:
         self.server = socket.socket()
         self.server.bind(("127.0.0.1", 0))
         self.server.listen(1)
-        self.sock = socket.create_connection(self.server.getsockname())
-        peer, _ = self.server.accept()
-        self.sink = peer
+        self.port = self.server.getsockname()[1]
 
         def drain() -> None:
             with contextlib.suppress(OSError):
-                while peer.recv(65536):
-                    pass
+                peer, _ = self.server.accept()
+                with peer:
+                    while peer.recv(65536):
+                        pass
 
         threading.Thread(target=drain, daemon=True).start()
+
+    def close(self) -> None:
+        with contextlib.suppress(OSError):
+            self.server.close()
+
+
+class _SocketFile:
+    """What pymavlink's MAVLink object writes to: one TCP socket."""
+
+    def __init__(self, port: int) -> None:
+        import socket
+
+        self.sock = socket.create_connection(("127.0.0.1", port))
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
 
     def write(self, buf: bytes) -> None:
         self.sock.sendall(buf)
 
     def close(self) -> None:
-        for s in (self.sock, self.sink, self.server):
-            with contextlib.suppress(OSError):
-                s.close()
+        with contextlib.suppress(OSError):
+            self.sock.close()
 
 
 def baseline(frames_dir: Path, fps: float, seconds: float, min_confidence: float = 0.5) -> list[float]:
-    """The same stages with direct calls in one process; glass-to-MAVLink of each frame that set a demand."""
+    """The same stages with direct calls in one process; glass-to-MAVLink of each frame that set a demand.
+
+    The set-points go through the same kind of TCP tap as the pipeline's and are timed where they arrive, so
+    both figures end at the same point: the bytes handed to the autopilot's link.
+    """
     os.environ.setdefault("MAVLINK20", "1")
     import cv2
     from pymavlink.dialects.v20 import ardupilotmega as mavlink2
@@ -289,11 +322,10 @@ def baseline(frames_dir: Path, fps: float, seconds: float, min_confidence: float
     from services.capture.core import build_frame, resolve_intrinsics
     from services.flightlink.core import Limits, clamp_setpoint
     from services.gesture.core import Classifier, GestureCore
-    from services.handpose.landmarker import Landmarker
-    from services.handpose.main import HandposeConfig, HandTracker
+    from services.handpose.main import HandposeConfig, HandTracker, open_landmarker
     from services.handpose.models import resolve_model_path
 
-    images = [cv2.imread(str(p)) for p in sorted(frames_dir.glob("*.png"))]
+    images = [cv2.imread(str(p)) for p in sorted(frames_dir.glob("*.bmp"))]
     h, w = images[0].shape[:2]
     intr = resolve_intrinsics(w, h, 0.0, 0.0, -1.0, -1.0, 69.0)
     offset = [0.0]
@@ -318,17 +350,22 @@ def baseline(frames_dir: Path, fps: float, seconds: float, min_confidence: float
     if arb.phase.name != "CONTROL":
         raise RuntimeError(f"baseline arbiter not in CONTROL: {arb.phase.name} ({arb.note})")
 
+    from services.bench.flying import MavlinkTap
+
     gcore = GestureCore(Classifier.load(), min_confidence)
-    link = _SocketFile()
+    drain = _Drain()
+    tap = MavlinkTap(drain.port)
+    link = _SocketFile(tap.port)
     mav = mavlink2.MAVLink(link, srcSystem=255, srcComponent=mavlink2.MAV_COMP_ID_MISSIONPLANNER)
     mask = (mavlink2.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_Y_IGNORE
             | mavlink2.POSITION_TARGET_TYPEMASK_Z_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_AX_IGNORE
             | mavlink2.POSITION_TARGET_TYPEMASK_AY_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_AZ_IGNORE
             | mavlink2.POSITION_TARGET_TYPEMASK_YAW_IGNORE)
-    out: list[float] = []
+    sent: list[tuple[float, tuple[float, ...]]] = []  # capture time, set-point values of each frame measured
     period = 1.0 / fps
-    with Landmarker(resolve_model_path(None), video=True) as lm:
-        tracker = HandTracker(HandposeConfig(), lm)
+    cfg = HandposeConfig()  # the service's defaults, as the pipeline's handpose runs them
+    with open_landmarker(cfg, resolve_model_path(None)) as lm:
+        tracker = HandTracker(cfg, lm)
         seq = 0
         t_end = time.monotonic() + seconds + 2.0
         warm_until = time.monotonic() + 2.0
@@ -351,9 +388,23 @@ def baseline(frames_dir: Path, fps: float, seconds: float, min_confidence: float
                 mav.set_position_target_local_ned_send(0, 1, 1, mavlink2.MAV_FRAME_BODY_OFFSET_NED, mask, 0, 0, 0,
                                                        sp.forward, sp.right, sp.down, 0, 0, 0, 0, sp.yaw_rate)
                 if time.monotonic() > warm_until:
-                    out.append(time.time() - capture_time)
+                    sent.append((capture_time, value_key(sp.forward, sp.right, sp.down, sp.yaw_rate)))
             arb.on_gesture(gcore.on_hand(hand))
+    time.sleep(0.2)  # the last writes reach the tap
+    writes = tap.since(sent[0][0] if sent else 0.0)
     link.close()
+    tap.close()
+    drain.close()
+    out: list[float] = []
+    i = 0
+    for capture_time, key in sent:  # in order: each frame's first write of its values after its capture
+        while i < len(writes) and (writes[i].t < capture_time or
+                                   value_key(writes[i].forward, writes[i].right, writes[i].down,
+                                             writes[i].yaw_rate) != key):
+            i += 1
+        if i < len(writes):
+            out.append(writes[i].t - capture_time)
+            i += 1
     return out
 
 
@@ -405,7 +456,9 @@ def report(res: PipelineResult, base: list[float], fps: float, base_load: float 
         say(f"    flightlink's own probe: command -> MAVLink write median {c.get('median', float('nan'))} ms, "
             f"p99 {c.get('p99', float('nan'))} ms (n={c.get('n', 0)})")
     if hp:
-        say(f"    handpose: MediaPipe {hp.get('ms_mediapipe_median')} ms, ours {hp.get('ms_ours_median')} ms (median)")
+        say(f"    handpose: models {hp.get('ms_mediapipe_median')} ms, ours {hp.get('ms_ours_median')} ms (median)")
+    if res.cpu:
+        say("  CPU (share of one core): " + "  ".join(f"{k} {100 * v:.0f}%" for k, v in res.cpu.items()))
     say(f"  sustained: {res.frames_published / res.seconds:.1f} frames/s captured, "
         f"{frames_traced / res.seconds:.1f} frames/s traced to a set-point on the wire, "
         f"{res.commands / res.seconds:.1f} commands/s")
@@ -426,7 +479,7 @@ def report(res: PipelineResult, base: list[float], fps: float, base_load: float 
             "stages_ms": stages, "frames_captured_per_s": res.frames_published / res.seconds,
             "frames_traced_per_s": frames_traced / res.seconds, "commands_per_s": res.commands / res.seconds,
             "max_frames_in_flight": max(in_flight, default=0), "targets": verdicts, "statuses": res.statuses,
-            "rss_mb": res.rss_mb, "vehicle": res.vehicle, "load_pipeline": res.load, "load_baseline": base_load}
+            "rss_mb": res.rss_mb, "cpu_share": res.cpu, "vehicle": res.vehicle, "load_pipeline": res.load, "load_baseline": base_load}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -200,11 +200,17 @@ def perform(op: Operator, watch: Watch, first: Shape, second: Shape, what: str,
     return t
 
 
-def arm_and_take_off(op: Operator, watch: Watch, height: float = 1.0) -> None:
-    """okay -> thumbs_up arms; okay -> one takes off; returns once airborne near `height`."""
+def arm_and_take_off(op: Operator, watch: Watch, height: float = 1.0, settle_s: float = 0.0) -> None:
+    """okay -> thumbs_up arms; okay -> one takes off; returns once airborne near `height`.
+
+    `settle_s`: the hand rests this long once armed, before the take-off gestures, so that an open-loop replay
+    of the recording still finds the vehicle armed when it shows them (a loaded machine arms later).
+    """
     watch.until("the autopilot link and a position estimate", link_ready, 30)
     watch.until("the arbiter commanding", lambda t, c: c is not None, 10)
     perform(op, watch, G.OKAY, G.THUMBS_UP, "armed", lambda t, c: t is not None and t.armed, 10)
+    if settle_s > 0:
+        op.show(REST, settle_s)
     perform(op, watch, G.OKAY, G.ONE, "take-off sent", lambda t, c: c is not None and c.action is Action.TAKEOFF)
     watch.until("airborne at the take-off height",
                 lambda t, c: t is not None and t.airborne and -t.position_ned[2] > 0.85 * height

@@ -7,6 +7,12 @@ passes through `landmarker.MEDIAPIPE_LABEL_TO_HAND` unchanged; the legacy API's 
 If a source delivers mirrored images (some webcam drivers do), flip the image (`omnirace capture --mirror`), not
 the label.
 
-Modules: core (pure math and message building), landmarker (the only mediapipe import), models (bundle
-provisioning, `omnirace models`), tools (`omnirace hand detect`), bench (`omnirace bench handpose`), main (service).
+Backends (`--model-backend`): `litert` (the default) runs the bundle's two models in LiteRT on every core and tracks
+the hand between frames the way MediaPipe's VIDEO mode does; `tasks` is MediaPipe Tasks' HandLandmarker itself,
+which runs its CPU graph on one thread on Linux (about 1.8x slower per frame here). Tests hold the two to the
+same landmarks on the real videos. Photos (`omnirace hand detect`, `gesture classify/eval`) use Tasks.
+
+Modules: core (pure math and message building), roi (the two-stage pipeline's region geometry, pure), landmarker
+(the only mediapipe import), litert (the LiteRT backend), models (bundle provisioning, `omnirace models`), tools
+(`omnirace hand detect`), bench (`omnirace bench handpose`), main (service).
 """

@@ -1,15 +1,18 @@
 """`omnirace bench handpose`: per-frame latency in VIDEO mode at 848x480 on the real videos, and our share.
 
-Each frame goes the way it goes in the service: the `Frame` payload bytes are decoded, MediaPipe runs, the
-operator's hand is chosen, its metric landmarks and pose computed, the `Hand` built and encoded. "ours" is
-all of that except the MediaPipe call itself. Targets on the project's 2-core machine: <= 10 ms median per
-tracked frame, <= 2 ms ours.
+Each frame goes the way it goes in the service: the `Frame` payload bytes are decoded, the hand models run,
+the operator's hand is chosen, its metric landmarks and pose computed, the `Hand` built and encoded. Both
+backends (litert, tasks) run on each landmark model (full, and lite when it is cached or given). "models" is
+the time inside the model runtime: the whole MediaPipe call for tasks, the two interpreters alone for litert
+(whose region crop and decoding count as ours). "ours" is everything else. Targets on the project's 2-core
+machine: <= 10 ms median per tracked frame, <= 2 ms ours.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import sys
 import time
@@ -20,9 +23,11 @@ import numpy as np
 
 from common.messages import Frame, decode, encode
 from services.capture.core import build_frame, resolve_intrinsics
-from services.handpose.landmarker import Landmarker
-from services.handpose.main import HandposeConfig, HandTracker
-from services.handpose.models import ModelMissingError, resolve_model_path
+from services.handpose.core import Backend
+from services.handpose.main import HandposeConfig, HandTracker, open_landmarker
+from services.handpose.models import ModelMissingError, cached_model_path, resolve_model_path
+
+log = logging.getLogger("omnirace.bench.handpose")
 
 DEFAULT_VIDEOS = ("samples_hand_landmarker_test_video.mp4", "samples_gesture_recognizer_test_video.mp4")
 
@@ -54,29 +59,38 @@ def synthetic_depth(size: tuple[int, int]) -> np.ndarray:
     return d
 
 
-def run_one(model: Path, frames: list[np.ndarray], fps: float, depth: bool, num_hands: int) -> dict[str, float]:
+def run_one(model: Path, frames: list[np.ndarray], fps: float, depth: bool, num_hands: int,
+            backend: Backend = Backend.LITERT) -> dict[str, float]:
     h, w = frames[0].shape[:2]
     intr = resolve_intrinsics(w, h, hfov_deg=69.0)
     d = synthetic_depth((w, h)) if depth else None
     payloads = [encode(build_frame("bench", i + 1, bgr=img, depth=d, intrinsics=intr, capture_time=1000.0 + i / fps))
                 for i, img in enumerate(frames)]
     total, mp, detected = [], [], 0
-    cfg = HandposeConfig(num_hands=num_hands)
-    with Landmarker(model, video=True, num_hands=num_hands) as lm:
+    cfg = HandposeConfig(num_hands=num_hands, model_backend=backend)
+    with open_landmarker(cfg, model) as lm:
         tracker = HandTracker(cfg, lm)
         start = time.perf_counter()
+        tracked = []  # a hand found in this frame and the last, with no detector run: tracking alone
+        prev = False
         for data in payloads:
+            runs = getattr(lm, "detector_runs", 0)
             t0 = time.perf_counter()
             hand = tracker.process(decode(data, Frame))
             encode(hand)
             total.append(time.perf_counter() - t0)
             mp.append(lm.last_call_s)
             detected += int(hand.detected)
+            tracked.append(hand.detected and prev and getattr(lm, "detector_runs", 0) == runs)
+            prev = hand.detected
         wall = time.perf_counter() - start
+        detector_runs = getattr(lm, "detector_runs", -1)
     tot, mpa = np.array(total) * 1000, np.array(mp) * 1000
     ours = tot - mpa
-    return {"frames": len(frames), "detected": detected, "fps_sustained": len(frames) / wall,
+    tr = tot[np.array(tracked, bool)]
+    return {"frames": len(frames), "detected": detected, "detector_runs": detector_runs, "fps_sustained": len(frames) / wall,
             "ms_median": float(np.median(tot)), "ms_p95": float(np.percentile(tot, 95)),
+            "tracked_frames": int(tr.size), "ms_tracked_median": float(np.median(tr)) if tr.size else float("nan"),
             "ms_mediapipe_median": float(np.median(mpa)), "ms_ours_median": float(np.median(ours)),
             "ms_ours_p95": float(np.percentile(ours, 95)), "ours_share": float(ours.sum() / tot.sum())}
 
@@ -86,6 +100,11 @@ def main(argv: list[str] | None = None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("videos", nargs="*", type=Path, help="videos to use (default: the two real test videos)")
     p.add_argument("--hand-model", type=Path, help="hand_landmarker.task (default: the cache)")
+    p.add_argument("--lite-model", type=Path, help="a lite bundle to run as well (default: the cache's "
+                                                   "hand_landmarker_lite.task if `omnirace models fetch --lite` made it)")
+    p.add_argument("--backend", choices=[b.value for b in Backend], action="append",
+                   help="backend(s) to run (repeatable; default both)")
+    p.add_argument("--no-depth", action="store_true", help="skip the runs with a synthetic depth image")
     p.add_argument("--size", default="848x480", help="frame size WxH the videos are resized to (default 848x480)")
     p.add_argument("--frames", type=int, default=0, help="frames per video (default all)")
     p.add_argument("--num-hands", type=int, default=1, help="hands MediaPipe looks for (default 1)")
@@ -103,6 +122,14 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError:
         p.error(f"--size {args.size!r} must look like 848x480")
     videos = args.videos or [default_video_dir() / v for v in DEFAULT_VIDEOS]
+    models = [("full", model)]
+    lite = args.lite_model or cached_model_path("lite")
+    if lite.is_file() and lite.resolve() != model.resolve():
+        models.append(("lite", lite))
+    elif args.lite_model:
+        print(f"omnirace bench handpose: no lite bundle at {args.lite_model}", file=sys.stderr)
+        return 1
+    backends = [Backend(b) for b in args.backend] if args.backend else list(Backend)
     rows = []
     for v in videos:
         if not v.is_file():
@@ -115,20 +142,30 @@ def main(argv: list[str] | None = None) -> int:
         if not frames:
             print(f"omnirace bench handpose: {v} has no readable frame", file=sys.stderr)
             return 1
-        for depth in (False, True):
-            r = run_one(model, frames, fps, depth, args.num_hands)
-            rows.append({"video": v.name, "size": f"{w}x{h}", "depth": depth, **r})
+        for variant, path in models:
+            for backend in backends:
+                for depth in (False,) if args.no_depth else (False, True):
+                    log.info("%s: %s on %s%s", v.name, variant, backend.value, ", with depth" if depth else "")
+                    r = run_one(path, frames, fps, depth, args.num_hands, backend)
+                    rows.append({"video": v.name, "size": f"{w}x{h}", "model": variant, "backend": backend.value,
+                                 "depth": depth, **r})
     if args.json:
         print(json.dumps(rows, indent=2))
         return 0
-    print(f"handpose, MediaPipe VIDEO mode, {w}x{h}, num_hands={args.num_hands}, {os.cpu_count()} cores; "
+    print(f"handpose, VIDEO mode (tracking), {w}x{h}, num_hands={args.num_hands}, {os.cpu_count()} cores; "
           "ms per frame from Frame payload received to Hand encoded")
-    head = f"{'video':44s} {'depth':5s} {'frames':>6s} {'hand':>5s} {'median':>7s} {'p95':>7s} {'mediapipe':>9s} " \
-           f"{'ours':>6s} {'ours p95':>8s} {'share':>6s} {'fps':>6s}"
+    head = f"{'video':42s} {'model':5s} {'backend':7s} {'depth':5s} {'frames':>6s} {'hand':>5s} {'median':>7s} " \
+           f"{'p95':>7s} {'tracked':>7s} {'models':>7s} {'ours':>6s} {'ours p95':>8s} {'share':>6s} {'fps':>6s}"
     print(head)
     for r in rows:
-        print(f"{r['video']:44s} {'yes' if r['depth'] else 'no':5s} {r['frames']:6d} {r['detected']:5d} "
-              f"{r['ms_median']:7.2f} {r['ms_p95']:7.2f} {r['ms_mediapipe_median']:9.2f} {r['ms_ours_median']:6.2f} "
+        print(f"{r['video'][:42]:42s} {r['model']:5s} {r['backend']:7s} {'yes' if r['depth'] else 'no':5s} "
+              f"{r['frames']:6d} {r['detected']:5d} {r['ms_median']:7.2f} {r['ms_p95']:7.2f} "
+              f"{r['ms_tracked_median']:7.2f} {r['ms_mediapipe_median']:7.2f} {r['ms_ours_median']:6.2f} "
               f"{r['ms_ours_p95']:8.2f} {100 * r['ours_share']:5.1f}% {r['fps_sustained']:6.1f}")
+    print("tracked: median over frames whose hand was tracked from the previous frame (no detector run)")
+    for variant, _ in models:
+        for backend in backends:
+            sel = [r["ms_tracked_median"] for r in rows if r["model"] == variant and r["backend"] == backend.value]
+            print(f"  {variant:5s} on {backend.value:7s}: median of the tracked-frame medians {np.median(sel):6.2f} ms")
     print("targets: median <= 10 ms per tracked frame, ours <= 2 ms")
     return 0

@@ -62,6 +62,20 @@ class HandDetection:
         return float(np.prod(np.maximum(hi - lo, 0.0)))
 
 
+class Backend(enum.StrEnum):
+    """What runs the hand models: LiteRT on every core (services.handpose.litert), or MediaPipe Tasks itself."""
+
+    LITERT = "litert"
+    TASKS = "tasks"
+
+
+class LandmarkModel(enum.StrEnum):
+    """Which landmark model of the cache a service loads when no bundle is named (`omnirace models fetch`)."""
+
+    FULL = "full"  # the accurate one, the default
+    LITE = "lite"  # about half the time per frame, a little less accurate (`omnirace models fetch --lite`)
+
+
 class OperatorHand(enum.StrEnum):
     """Which of several detected hands is the operator's."""
 

@@ -19,12 +19,15 @@ from common.messages import ColorFormat, Frame, Hand
 from common.service import ServiceContext, StartupError, run_service
 from services.handpose.core import (
     DEFAULT_PALM_LENGTH_M,
+    Backend,
+    LandmarkModel,
     OperatorHand,
     build_hand,
     metric_landmarks,
     select_operator,
 )
 from services.handpose.landmarker import Landmarker
+from services.handpose.litert import LiteRTLandmarker
 from services.handpose.models import resolve_model_path
 
 
@@ -32,6 +35,13 @@ from services.handpose.models import resolve_model_path
 class HandposeConfig:
     bus: BusConfig = option(factory=BusConfig)
     hand_model: Path | None = option(None, "hand_landmarker.task to load; empty = the cache of `omnirace models fetch`")
+    landmark_model: LandmarkModel = option(LandmarkModel.FULL, "the cached bundle to load when --hand-model is "
+                                                               "empty: full, or lite (faster, fetched with "
+                                                               "`omnirace models fetch --lite`)")
+    model_backend: Backend = option(Backend.LITERT, "what runs the bundle's two models: litert (tracks like "
+                                                    "MediaPipe's VIDEO mode, on --model-threads cores) or tasks "
+                                                    "(MediaPipe Tasks itself, one thread on Linux)")
+    model_threads: int = option(0, "LiteRT threads for the models; 0 = one per core")
     num_hands: int = option(1, "hands MediaPipe looks for; more than are in view runs its detector on every frame")
     operator_hand: OperatorHand = option(OperatorHand.MOST_CONFIDENT, "which detected hand is the operator's")
     palm_length_m: float = option(DEFAULT_PALM_LENGTH_M, "the operator's wrist-to-middle-knuckle length in metres, "
@@ -45,6 +55,8 @@ class HandposeConfig:
     def validate(self) -> None:
         if not 1 <= self.num_hands <= 4:
             raise ConfigError(f"--num-hands {self.num_hands} must be between 1 and 4")
+        if not 0 <= self.model_threads <= 64:
+            raise ConfigError(f"--model-threads {self.model_threads} must be between 0 (one per core) and 64")
         if not 0.03 <= self.palm_length_m <= 0.2:
             raise ConfigError(f"--palm-length-m {self.palm_length_m} must be between 0.03 and 0.2 (metres)")
         if not 0 <= self.depth_window <= 20:
@@ -66,10 +78,20 @@ def decode_color(frame: Frame) -> np.ndarray:
     return img
 
 
+def open_landmarker(cfg: HandposeConfig, path: Path) -> Landmarker | LiteRTLandmarker:
+    """The configured backend on the bundle at `path` (close it, or use `with`)."""
+    kwargs = dict(video=cfg.video_mode, num_hands=cfg.num_hands, min_detection_confidence=cfg.min_detection_confidence,
+                  min_presence_confidence=cfg.min_presence_confidence,
+                  min_tracking_confidence=cfg.min_tracking_confidence)
+    if cfg.model_backend is Backend.LITERT:
+        return LiteRTLandmarker(path, threads=cfg.model_threads, **kwargs)
+    return Landmarker(path, **kwargs)
+
+
 class HandTracker:
     """Frame -> Hand with timing; shared by the service and the benchmark."""
 
-    def __init__(self, cfg: HandposeConfig, landmarker: Landmarker):
+    def __init__(self, cfg: HandposeConfig, landmarker: Landmarker | LiteRTLandmarker):
         self.cfg = cfg
         self.landmarker = landmarker
         self.seq = 0
@@ -119,16 +141,15 @@ class Timings:
 
 def setup(ctx: ServiceContext) -> None:
     cfg: HandposeConfig = ctx.cfg
-    path = resolve_model_path(cfg.hand_model)
+    path = resolve_model_path(cfg.hand_model, cfg.landmark_model.value)
     try:
-        lm = Landmarker(path, video=cfg.video_mode, num_hands=cfg.num_hands,
-                        min_detection_confidence=cfg.min_detection_confidence,
-                        min_presence_confidence=cfg.min_presence_confidence,
-                        min_tracking_confidence=cfg.min_tracking_confidence)
+        lm = open_landmarker(cfg, path)
     except (RuntimeError, ValueError, OSError) as e:
         raise StartupError(f"cannot load the hand model {path}: {e}") from None
     ctx.on_stop(lm.close)
-    ctx.log.info("hand model %s, %s mode", path, "VIDEO" if cfg.video_mode else "IMAGE")
+    threads = f", {lm.threads} threads" if isinstance(lm, LiteRTLandmarker) else ""
+    ctx.log.info("hand model %s on %s%s, %s mode", path, cfg.model_backend.value, threads,
+                 "VIDEO" if cfg.video_mode else "IMAGE")
     tracker = HandTracker(cfg, lm)
     timings = Timings()
     pub: Publisher = ctx.publisher(Stream.HAND)

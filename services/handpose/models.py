@@ -54,16 +54,18 @@ def cached_model_path(variant: str = "full") -> Path:
     return cache_dir() / VARIANTS[variant][0]
 
 
-def resolve_model_path(explicit: Path | None = None) -> Path:
-    """The bundle to load: `explicit`, else $OMNIRACE_HAND_MODEL, else the cache; ModelMissingError if absent."""
+def resolve_model_path(explicit: Path | None = None, variant: str = "full") -> Path:
+    """The bundle to load: `explicit`, else $OMNIRACE_HAND_MODEL, else the cache's bundle of `variant` (full or
+    lite); ModelMissingError if absent."""
     if explicit is not None:
         where, path = "--hand-model", Path(explicit).expanduser()
     elif os.environ.get(HAND_MODEL_ENV, "").strip():
         where, path = HAND_MODEL_ENV, Path(os.environ[HAND_MODEL_ENV].strip()).expanduser()
     else:
-        where, path = "the model cache", cached_model_path()
+        where, path = "the model cache", cached_model_path(variant)
     if not path.is_file():
-        raise ModelMissingError(f"no hand landmarker model at {path} ({where}): {HOW_TO_GET}")
+        how = HOW_TO_GET if variant == "full" else HOW_TO_GET.replace("models fetch`", "models fetch --lite`")
+        raise ModelMissingError(f"no hand landmarker model at {path} ({where}): {how}")
     return path
 
 
@@ -138,7 +140,8 @@ def main(argv: list[str] | None = None) -> int:
                                      "that it loads, print its path (no download when cached)")
     f.add_argument("--force", action="store_true", help="rebuild even when a cached bundle loads")
     f.add_argument("--lite", action="store_true", help="use the lite landmark model (faster, a little less accurate); "
-                                                       "cached as hand_landmarker_lite.task, pass it with --hand-model")
+                                                       "cached as hand_landmarker_lite.task; handpose loads it with "
+                                                       "--landmark-model lite")
     sub.add_parser("path", help="print the path of the model the services would use (exit 1 if there is none)")
     args = p.parse_args(argv)
     if args.cmd == "fetch":
