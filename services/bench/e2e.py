@@ -8,7 +8,8 @@ changes the demand: each frame's set-point then goes out at once and can be foun
 Where the times come from: each message's `Header.stamps` (the time each stage finished), and for "written to
 the autopilot" a TCP tap between flightlink and the sim that time-stamps each SET_POSITION_TARGET_LOCAL_NED as
 its bytes arrive and matches it to its Command by value. The same stages are then run in one process with
-direct calls (no bus, the same video at the same rate, set-points written to a socket) as the baseline.
+direct calls (no bus, the same video at the same rate, set-points timed at the same kind of tap) as the
+baseline. Both run handpose as OMNIRACE_* says (e.g. OMNIRACE_LANDMARK_MODEL=lite for the lite model).
 """
 
 from __future__ import annotations
@@ -363,8 +364,11 @@ def baseline(frames_dir: Path, fps: float, seconds: float, min_confidence: float
             | mavlink2.POSITION_TARGET_TYPEMASK_YAW_IGNORE)
     sent: list[tuple[float, tuple[float, ...]]] = []  # capture time, set-point values of each frame measured
     period = 1.0 / fps
-    cfg = HandposeConfig()  # the service's defaults, as the pipeline's handpose runs them
-    with open_landmarker(cfg, resolve_model_path(None)) as lm:
+    from common.config import load
+
+    # the settings the pipeline's handpose process runs with: its defaults and the OMNIRACE_* environment
+    cfg = load(HandposeConfig, [], "omnirace bench e2e (baseline handpose)", "")
+    with open_landmarker(cfg, resolve_model_path(cfg.hand_model, cfg.landmark_model.value)) as lm:
         tracker = HandTracker(cfg, lm)
         seq = 0
         t_end = time.monotonic() + seconds + 2.0
