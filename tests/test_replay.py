@@ -102,9 +102,10 @@ def test_replaying_the_operator_gives_the_same_gesture_and_command_sequence(mesh
     rec = record(mesh, first, "**")
     recorder_ready(mesh)
     with rig.flying() as (op, watch):
-        # a rest after arming: the replay is open loop and its fresh vehicle may arm later on a loaded machine
-        arm_and_take_off(op, watch, height=1.0, settle_s=2.0)
-        enter_control(op, watch)
+        # each sequence's last gesture held 0.5 s past the response: the replay is open loop, and a gesture held
+        # just long enough here falls short there when the machine is busier (seen: take-off never sent)
+        arm_and_take_off(op, watch, height=1.0, margin_s=0.5)
+        enter_control(op, watch, margin_s=0.5)
         op.show(REST, 1.0)
     stop(rec)
     mesh.close()

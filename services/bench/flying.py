@@ -190,36 +190,42 @@ def link_ready(t: Telemetry | None, _c: Command | None) -> bool:
 
 
 def perform(op: Operator, watch: Watch, first: Shape, second: Shape, what: str,
-            pred: Callable[[Telemetry | None, Command | None], bool], timeout: float = 6.0) -> float:
-    """Show `first` then `second` (a two-gesture sequence) until `pred`; then rest. Returns when `pred` held."""
+            pred: Callable[[Telemetry | None, Command | None], bool], timeout: float = 6.0,
+            margin_s: float = 0.0) -> float:
+    """Show `first` then `second` (a two-gesture sequence) until `pred`, `second` for `margin_s` more; then rest.
+
+    Returns when `pred` held. A closed-loop operator lets go as soon as the system responds, so its recorded
+    `second` is held just long enough; `margin_s` gives an open-loop replay of the recording room for a
+    slower machine.
+    """
     op.show(REST, 0.3)
     op.show(first, HOLD_S)
     op.show(second)
     t = watch.until(what, pred, timeout)
+    if margin_s > 0:
+        time.sleep(margin_s)
     op.show(REST, 1.2)  # past the grammar's cool-down
     return t
 
 
-def arm_and_take_off(op: Operator, watch: Watch, height: float = 1.0, settle_s: float = 0.0) -> None:
-    """okay -> thumbs_up arms; okay -> one takes off; returns once airborne near `height`.
-
-    `settle_s`: the hand rests this long once armed, before the take-off gestures, so that an open-loop replay
-    of the recording still finds the vehicle armed when it shows them (a loaded machine arms later).
-    """
+def arm_and_take_off(op: Operator, watch: Watch, height: float = 1.0, margin_s: float = 0.0) -> None:
+    """okay -> thumbs_up arms; okay -> one takes off; returns once airborne near `height` (`margin_s`: see
+    `perform`)."""
     watch.until("the autopilot link and a position estimate", link_ready, 30)
     watch.until("the arbiter commanding", lambda t, c: c is not None, 10)
-    perform(op, watch, G.OKAY, G.THUMBS_UP, "armed", lambda t, c: t is not None and t.armed, 10)
-    if settle_s > 0:
-        op.show(REST, settle_s)
-    perform(op, watch, G.OKAY, G.ONE, "take-off sent", lambda t, c: c is not None and c.action is Action.TAKEOFF)
+    perform(op, watch, G.OKAY, G.THUMBS_UP, "armed", lambda t, c: t is not None and t.armed, 10, margin_s)
+    perform(op, watch, G.OKAY, G.ONE, "take-off sent", lambda t, c: c is not None and c.action is Action.TAKEOFF,
+            margin_s=margin_s)
     watch.until("airborne at the take-off height",
                 lambda t, c: t is not None and t.airborne and -t.position_ned[2] > 0.85 * height
                 and c is not None and c.state == "FLYING", 30)
 
 
-def enter_control(op: Operator, watch: Watch, show_five: bool = True) -> None:
-    """rock -> thumbs_up enters CONTROL; then five held level becomes the neutral pose."""
-    perform(op, watch, G.ROCK, G.THUMBS_UP, "CONTROL", lambda t, c: c is not None and c.state == "CONTROL")
+def enter_control(op: Operator, watch: Watch, show_five: bool = True, margin_s: float = 0.0) -> None:
+    """rock -> thumbs_up enters CONTROL; then five held level becomes the neutral pose (`margin_s`: see
+    `perform`)."""
+    perform(op, watch, G.ROCK, G.THUMBS_UP, "CONTROL", lambda t, c: c is not None and c.state == "CONTROL",
+            margin_s=margin_s)
     if show_five:
         op.fly()
         watch.until("flying (neutral) in CONTROL", lambda t, c: c is not None and c.state == "CONTROL"
