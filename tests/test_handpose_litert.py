@@ -226,3 +226,22 @@ def test_config_names_backend_threads_and_variant(tmp_path: Path, monkeypatch: p
         resolve_model_path(None, "lite")
     with pytest.raises(ModelMissingError, match=r"models fetch\` \(downloads"):
         resolve_model_path(None, "full")
+
+
+def test_bench_prints_a_row_per_video_model_and_backend(both, hand_model: Path, shared: Path,
+                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    from services.handpose import bench
+
+    video = shared / VIDEOS / "samples_hand_landmarker_test_video.mp4"
+    assert bench.main(["handpose", str(video), "--hand-model", str(hand_model), "--lite-model", str(hand_model),
+                       "--frames", "8", "--no-depth", "--json"]) == 1
+    assert "is the --hand-model bundle itself" in capsys.readouterr().err
+    assert bench.main([str(video), "--hand-model", str(hand_model), "--frames", "8", "--no-depth", "--json"]) == 0
+    rows = __import__("json").loads(capsys.readouterr().out)
+    by = {(r["model"], r["backend"]) for r in rows}
+    assert ("full", "litert") in by and ("full", "tasks") in by
+    for r in rows:
+        assert r["frames"] == 8 and r["detected"] >= 6
+        assert 0 < r["ms_mediapipe_median"] < r["ms_median"]  # the model time is part of the frame's
+    litert = next(r for r in rows if r["backend"] == "litert")
+    assert litert["detector_runs"] <= 2  # one steady hand: found once, then tracked

@@ -394,7 +394,10 @@ def baseline(frames_dir: Path, fps: float, seconds: float, min_confidence: float
                 if time.monotonic() > warm_until:
                     sent.append((capture_time, value_key(sp.forward, sp.right, sp.down, sp.yaw_rate)))
             arb.on_gesture(gcore.on_hand(hand))
-    time.sleep(0.2)  # the last writes reach the tap
+    if sent:  # the last set-point reaches the tap
+        last_t, last_key = sent[-1]
+        tap.until("the baseline's last set-point", lambda w: value_key(w.forward, w.right, w.down, w.yaw_rate)
+                  == last_key, after=last_t, timeout=2.0)
     writes = tap.since(sent[0][0] if sent else 0.0)
     link.close()
     tap.close()

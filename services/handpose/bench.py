@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import os
 import sys
 import time
@@ -26,8 +25,6 @@ from services.capture.core import build_frame, resolve_intrinsics
 from services.handpose.core import Backend
 from services.handpose.main import HandposeConfig, HandTracker, open_landmarker
 from services.handpose.models import ModelMissingError, cached_model_path, resolve_model_path
-
-log = logging.getLogger("omnirace.bench.handpose")
 
 DEFAULT_VIDEOS = ("samples_hand_landmarker_test_video.mp4", "samples_gesture_recognizer_test_video.mp4")
 
@@ -102,8 +99,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--hand-model", type=Path, help="hand_landmarker.task (default: the cache)")
     p.add_argument("--lite-model", type=Path, help="a lite bundle to run as well (default: the cache's "
                                                    "hand_landmarker_lite.task if `omnirace models fetch --lite` made it)")
-    p.add_argument("--backend", choices=[b.value for b in Backend], action="append",
-                   help="backend(s) to run (repeatable; default both)")
+    p.add_argument("--model-backend", choices=[b.value for b in Backend], action="append",
+                   help="backend(s) to run, as handpose's --model-backend (repeatable; default both)")
     p.add_argument("--no-depth", action="store_true", help="skip the runs with a synthetic depth image")
     p.add_argument("--size", default="848x480", help="frame size WxH the videos are resized to (default 848x480)")
     p.add_argument("--frames", type=int, default=0, help="frames per video (default all)")
@@ -127,9 +124,10 @@ def main(argv: list[str] | None = None) -> int:
     if lite.is_file() and lite.resolve() != model.resolve():
         models.append(("lite", lite))
     elif args.lite_model:
-        print(f"omnirace bench handpose: no lite bundle at {args.lite_model}", file=sys.stderr)
+        why = "is the --hand-model bundle itself" if lite.is_file() else "does not exist"
+        print(f"omnirace bench handpose: --lite-model {args.lite_model} {why}", file=sys.stderr)
         return 1
-    backends = [Backend(b) for b in args.backend] if args.backend else list(Backend)
+    backends = [Backend(b) for b in args.model_backend] if args.model_backend else list(Backend)
     rows = []
     for v in videos:
         if not v.is_file():
@@ -145,7 +143,9 @@ def main(argv: list[str] | None = None) -> int:
         for variant, path in models:
             for backend in backends:
                 for depth in (False,) if args.no_depth else (False, True):
-                    log.info("%s: %s on %s%s", v.name, variant, backend.value, ", with depth" if depth else "")
+                    # progress for the user: the whole run takes a minute or two
+                    print(f"{v.name}: {variant} on {backend.value}{', with depth' if depth else ''} ...",
+                          file=sys.stderr, flush=True)
                     r = run_one(path, frames, fps, depth, args.num_hands, backend)
                     rows.append({"video": v.name, "size": f"{w}x{h}", "model": variant, "backend": backend.value,
                                  "depth": depth, **r})
