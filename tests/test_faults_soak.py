@@ -89,5 +89,38 @@ def test_single_process_baseline_traces_frames_to_mavlink_writes(tmp_path, share
     n = extract_frames(shared / "videos" / "samples_hand_landmarker_test_video.mp4", frames, limit=90)
     assert n == 90
     out = baseline(frames, 30.0, 3.0)
-    assert out, "the one-process baseline wrote no set-point"
-    assert all(0 < v < 1.0 for v in out)
+    assert out.glass_s, "the one-process baseline wrote no set-point"
+    assert all(0 < v < 1.0 for v in out.glass_s)
+    assert len(out.models_s) >= 60 and all(0 < v < 1.0 for v in out.models_s)
+
+
+@pytest.mark.slow
+def test_the_baseline_flies_the_pipelines_sim_once_the_services_have_gone(tmp_path, shared, mesh):
+    why = missing_models(handpose=True)
+    if why:
+        pytest.skip(why)
+    import time
+
+    from services.bench.e2e import ARBITER_ARGS, baseline, extract_frames
+    from services.bench.flying import arm_and_take_off
+    from services.bench.rig import Rig
+
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    extract_frames(shared / "videos" / "samples_hand_landmarker_test_video.mp4", frames, limit=60)
+    rig = Rig(mesh, arbiter_args=ARBITER_ARGS)
+    rig.start_core()
+    with rig.flying() as (op, watch):
+        tap = rig.tap
+        assert tap is not None
+        arm_and_take_off(op, watch, height=2.0)
+        for name in ("gesture", "arbiter", "flightlink"):
+            rig.procs[name].terminate()
+        t0 = time.time()
+        out = baseline(frames, 30.0, 2.0, tap=tap)
+        assert out.glass_s, "the baseline wrote no set-point"
+        writes = tap.since(t0)
+        # a second connection through the rig's tap: the bytes went to the same simulated copter
+        assert writes and {w.connection for w in writes} == {2}, {w.connection for w in writes}
+        assert sum(not w.is_zero() for w in writes) >= len(out.glass_s)
+        assert rig.procs["sim"].proc.poll() is None, "the sim died under the baseline's link"

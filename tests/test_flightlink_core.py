@@ -237,3 +237,16 @@ def test_link_is_connecting_until_the_vehicle_state_is_known_after_a_connection(
     assert link_state(quiet, 100.0 + STATE_GRACE_S + 0.1, timeout_s=3.0) is LinkState.CONNECTED
     assert link_state(s, 104.0, timeout_s=3.0) is LinkState.LOST
     assert link_state(VehicleState(), 1.0, timeout_s=3.0) is LinkState.CONNECTING
+
+
+def test_a_vehicle_state_copy_does_not_change_with_the_original():
+    s = VehicleState(armed=True, mode="GUIDED", position_ned=[1.0, 2.0, -3.0])
+    s.texts.append((1.0, "PreArm: hello"))
+    c = s.copy()
+    assert c == s and c.texts.maxlen == s.texts.maxlen
+    s.position_ned[0] = 9.0
+    s.attitude.append(0.0)
+    s.texts.append((2.0, "later"))
+    s.armed = False
+    assert c.position_ned == [1.0, 2.0, -3.0] and len(c.attitude) == 3
+    assert c.texts_since(0.0) == ["PreArm: hello"] and c.armed

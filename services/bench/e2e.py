@@ -8,8 +8,9 @@ changes the demand: each frame's set-point then goes out at once and can be foun
 Where the times come from: each message's `Header.stamps` (the time each stage finished), and for "written to
 the autopilot" a TCP tap between flightlink and the sim that time-stamps each SET_POSITION_TARGET_LOCAL_NED as
 its bytes arrive and matches it to its Command by value. The same stages are then run in one process with
-direct calls (no bus, the same video at the same rate, set-points timed at the same kind of tap) as the
-baseline. Both run handpose as OMNIRACE_* says (e.g. OMNIRACE_LANDMARK_MODEL=lite for the lite model).
+direct calls as the baseline: no bus, the same video at the same rate, set-points written to the same
+simulated copter through the same tap once the services have stopped (the autopilot's stand-in shares the
+machine in both runs, as it must: on a real flight it has its own). Both run handpose as OMNIRACE_* says (e.g. OMNIRACE_LANDMARK_MODEL=lite for the lite model).
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from common.messages import Command, Telemetry
-from services.bench.flying import SetpointWrite, arm_and_take_off, enter_control
+from services.bench.flying import MavlinkTap, SetpointWrite, arm_and_take_off, enter_control
 from services.bench.rig import BenchMesh, Rig
 
 log = logging.getLogger("omnirace.bench.e2e")
@@ -264,7 +265,7 @@ def _published(rig: Rig, service: str) -> int:
 
 
 class _Drain:
-    """A TCP server that reads and discards what one client sends: the autopilot end of the baseline's link."""
+    """A TCP server that reads and discards what one client sends: the autopilot end of a baseline run alone."""
 
     def __init__(self) -> None:
         import socket
@@ -289,28 +290,48 @@ class _Drain:
             self.server.close()
 
 
-class _SocketFile:
-    """What pymavlink's MAVLink object writes to: one TCP socket."""
+class _SocketLink:
+    """The baseline's MAVLink link: one TCP socket that pymavlink writes to; what the autopilot sends back is
+    read and dropped on a thread (the streams flightlink asks for keep the sim as busy as in the pipeline)."""
 
     def __init__(self, port: int) -> None:
         import socket
+        import threading
 
         self.sock = socket.create_connection(("127.0.0.1", port))
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+        def drain() -> None:
+            with contextlib.suppress(OSError):
+                while self.sock.recv(65536):
+                    pass
+
+        threading.Thread(target=drain, daemon=True).start()
 
     def write(self, buf: bytes) -> None:
         self.sock.sendall(buf)
 
     def close(self) -> None:
         with contextlib.suppress(OSError):
+            self.sock.shutdown(2)
+        with contextlib.suppress(OSError):
             self.sock.close()
 
 
-def baseline(frames_dir: Path, fps: float, seconds: float, min_confidence: float = 0.5) -> list[float]:
+@dataclass
+class Baseline:
+    glass_s: list[float]  # glass-to-MAVLink of each frame that set a demand
+    models_s: list[float]  # the hand models' time per frame
+
+
+def baseline(frames_dir: Path, fps: float, seconds: float, min_confidence: float = 0.5,
+             tap: MavlinkTap | None = None) -> Baseline:
     """The same stages with direct calls in one process; glass-to-MAVLink of each frame that set a demand.
 
-    The set-points go through the same kind of TCP tap as the pipeline's and are timed where they arrive, so
-    both figures end at the same point: the bytes handed to the autopilot's link.
+    With `tap` (the rig's, relaying to its simulated copter once flightlink has gone) the set-points fly the
+    same copter as the pipeline's did, so the autopilot's stand-in shares the machine in both runs; without,
+    they go to a socket that discards them. Either way they pass a TCP tap like the pipeline's and are timed
+    where they arrive, so both figures end at the same point: the bytes handed to the autopilot's link.
     """
     os.environ.setdefault("MAVLINK20", "1")
     import cv2
@@ -351,18 +372,24 @@ def baseline(frames_dir: Path, fps: float, seconds: float, min_confidence: float
     if arb.phase.name != "CONTROL":
         raise RuntimeError(f"baseline arbiter not in CONTROL: {arb.phase.name} ({arb.note})")
 
-    from services.bench.flying import MavlinkTap
+    from services.flightlink.mavlink_io import STREAMS_HZ
 
     gcore = GestureCore(Classifier.load(), min_confidence)
-    drain = _Drain()
-    tap = MavlinkTap(drain.port)
-    link = _SocketFile(tap.port)
+    own = tap is None
+    drain = _Drain() if own else None
+    if drain is not None:
+        tap = MavlinkTap(drain.port)
+    assert tap is not None
+    link = _SocketLink(tap.port)
     mav = mavlink2.MAVLink(link, srcSystem=255, srcComponent=mavlink2.MAV_COMP_ID_MISSIONPLANNER)
+    for msg_id, hz in STREAMS_HZ.items():
+        mav.command_long_send(1, 1, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 1e6 / hz, 0, 0, 0, 0, 0)
     mask = (mavlink2.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_Y_IGNORE
             | mavlink2.POSITION_TARGET_TYPEMASK_Z_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_AX_IGNORE
             | mavlink2.POSITION_TARGET_TYPEMASK_AY_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_AZ_IGNORE
             | mavlink2.POSITION_TARGET_TYPEMASK_YAW_IGNORE)
     sent: list[tuple[float, tuple[float, ...]]] = []  # capture time, set-point values of each frame measured
+    models_s: list[float] = []  # the hand models' time of each frame measured
     period = 1.0 / fps
     from common.config import load
 
@@ -384,6 +411,8 @@ def baseline(frames_dir: Path, fps: float, seconds: float, min_confidence: float
             capture_time = time.time()
             frame = build_frame("baseline", seq, bgr=img, intrinsics=intr, capture_time=capture_time)
             hand = tracker.process(frame)
+            if time.monotonic() > warm_until:
+                models_s.append(lm.last_call_s)
             arb.on_telemetry(tele())
             changed = arb.on_hand(hand)
             cmd = arb.command(seq)
@@ -400,8 +429,9 @@ def baseline(frames_dir: Path, fps: float, seconds: float, min_confidence: float
                   == last_key, after=last_t, timeout=2.0)
     writes = tap.since(sent[0][0] if sent else 0.0)
     link.close()
-    tap.close()
-    drain.close()
+    if drain is not None:
+        tap.close()
+        drain.close()
     out: list[float] = []
     i = 0
     for capture_time, key in sent:  # in order: each frame's first write of its values after its capture
@@ -412,7 +442,7 @@ def baseline(frames_dir: Path, fps: float, seconds: float, min_confidence: float
         if i < len(writes):
             out.append(writes[i].t - capture_time)
             i += 1
-    return out
+    return Baseline(out, models_s)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -434,11 +464,11 @@ def stage_figures(traces: list[Trace]) -> dict[str, dict[str, float]]:
     return figs
 
 
-def report(res: PipelineResult, base: list[float], fps: float, base_load: float = float("nan"),
+def report(res: PipelineResult, base: Baseline | None, fps: float, base_load: float = float("nan"),
            say=say) -> dict[str, Any]:
     glass = [t.written - t.capture for t in res.traces]
     g = summary_ms(glass)
-    b = summary_ms(base)
+    b = summary_ms(base.glass_s if base is not None else [])
     ratio = (g["median"] / b["median"]) if g.get("n") and b.get("n") else float("nan")
     frames_traced = len({t.capture for t in res.traces})
     # frames captured after this one while it was still on its way: 0 means nothing waited behind it
@@ -453,7 +483,7 @@ def report(res: PipelineResult, base: list[float], fps: float, base_load: float 
     say(f"omnirace bench e2e: {res.seconds:.0f} s at {fps:g} fps, 6 processes "
         "(capture -> handpose -> gesture -> arbiter -> flightlink -> sim)")
     say(f"  glass-to-MAVLink, pipeline     {fmt(g)}")
-    say(f"  glass-to-MAVLink, one process  {fmt(b)}")
+    say(f"  glass-to-MAVLink, one process  {fmt(b)}   (the same sim)")
     say(f"  ratio at the median            {ratio:.2f}x")
     say("  per stage (pipeline; the set-point follows the hand, the gesture joins from the side):")
     for k, v in stages.items():
@@ -462,8 +492,10 @@ def report(res: PipelineResult, base: list[float], fps: float, base_load: float 
         c = fl["cmd_to_mavlink_ms"]
         say(f"    flightlink's own probe: command -> MAVLink write median {c.get('median', float('nan'))} ms, "
             f"p99 {c.get('p99', float('nan'))} ms (n={c.get('n', 0)})")
+    base_models = summary_ms(base.models_s if base is not None else [])
     if hp:
-        say(f"    handpose: models {hp.get('ms_mediapipe_median')} ms, ours {hp.get('ms_ours_median')} ms (median)")
+        one = f"; one process: models {base_models['median']} ms" if base_models.get("n") else ""
+        say(f"    handpose: models {hp.get('ms_mediapipe_median')} ms, ours {hp.get('ms_ours_median')} ms (median){one}")
     if res.cpu:
         say("  CPU (share of one core): " + "  ".join(f"{k} {100 * v:.0f}%" for k, v in res.cpu.items()))
     say(f"  sustained: {res.frames_published / res.seconds:.1f} frames/s captured, "
@@ -482,7 +514,7 @@ def report(res: PipelineResult, base: list[float], fps: float, base_load: float 
         "zero frames queued": bool(in_flight) and max(in_flight) <= 1 and (late.get("median", 0) <= 1.5 * early.get("median", 1)),
     }
     say("  targets: " + "; ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in verdicts.items()))
-    return {"fps": fps, "seconds": res.seconds, "glass_to_mavlink_ms": g, "baseline_ms": b, "ratio_median": ratio,
+    return {"fps": fps, "seconds": res.seconds, "glass_to_mavlink_ms": g, "baseline_ms": b, "baseline_models_ms": base_models, "ratio_median": ratio,
             "stages_ms": stages, "frames_captured_per_s": res.frames_published / res.seconds,
             "frames_traced_per_s": frames_traced / res.seconds, "commands_per_s": res.commands / res.seconds,
             "max_frames_in_flight": max(in_flight, default=0), "targets": verdicts, "statuses": res.statuses,
@@ -511,18 +543,22 @@ def main(argv: list[str] | None = None) -> int:
         frames.mkdir()
         n = extract_frames(ns.video, frames)
         say(f"{n} frames of {ns.video.name}")
+        base: Baseline | None = None
         try:
             with pipeline(frames, ns.fps, ns.min_confidence) as (rig, _op, watch):
                 say(f"measuring {ns.seconds:g} s ...")
                 res = measure(rig, watch, ns.seconds)
+                if not ns.no_baseline:
+                    # the services go; the simulated copter stays in the air for the baseline to fly
+                    for name in SERVICES[:-1]:
+                        rig.procs[name].terminate()
+                    say(f"baseline: the same stages in one process, flying the same sim, {ns.seconds:g} s ...")
+                    base = baseline(frames, ns.fps, ns.seconds, ns.min_confidence, tap=rig.tap)
+                    base_load = os.getloadavg()[0]
         except AssertionError as e:
             sys.stderr.write(f"omnirace bench e2e: the pipeline did not fly: {e}\n")
             return 1
-        base: list[float] = []
-        if not ns.no_baseline:
-            say(f"baseline: the same stages in one process, {ns.seconds:g} s ...")
-            base = baseline(frames, ns.fps, ns.seconds, ns.min_confidence)
-    figures = report(res, base, ns.fps, os.getloadavg()[0])
+    figures = report(res, base, ns.fps, base_load if base is not None else float("nan"))
     if ns.json is not None:
         ns.json.write_text(json.dumps(figures, indent=2, default=str))
     return 0

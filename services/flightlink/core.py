@@ -13,7 +13,7 @@ import statistics
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 from common.messages import Action, Command, CommandSource, LinkState, Outcome, Setpoint
@@ -275,6 +275,12 @@ class VehicleState:
 
     def texts_since(self, t: float) -> list[str]:
         return [text for when, text in self.texts if when >= t]
+
+    def copy(self) -> VehicleState:
+        """An independent copy (its lists and texts are its own). Taken for every set-point written, so a
+        cheap one: `copy.deepcopy` took ~150 us here, on the path from Command to MAVLink."""
+        return replace(self, position_ned=list(self.position_ned), velocity_ned=list(self.velocity_ned),
+                       attitude=list(self.attitude), texts=deque(self.texts, maxlen=self.texts.maxlen))
 
 
 STATE_GRACE_S = 2.0  # an autopilot that never sends EXTENDED_SYS_STATE is taken as connected after this

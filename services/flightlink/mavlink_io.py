@@ -7,7 +7,6 @@ A reader thread owns all receiving; any thread may send (one lock). The vehicle'
 from __future__ import annotations
 
 import contextlib
-import copy
 import logging
 import math
 import os
@@ -342,4 +341,4 @@ class MavlinkAutopilot:
 
     def snapshot(self) -> VehicleState:
         with self._lock:
-            return copy.deepcopy(self.state)
+            return self.state.copy()

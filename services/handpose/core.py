@@ -287,17 +287,21 @@ def metric_landmarks(det: HandDetection, intr: Intrinsics | None, depth: np.ndar
 
 def build_hand(header: Header, seq: int, width: int, height: int, det: HandDetection | None,
                metric: Metric | None = None, now: float | None = None) -> Hand:
-    """The `Hand` message for one frame: `det` None means no operator hand was found."""
-    h = header.stamped(STAGE, seq, now)
+    """The `Hand` message for one frame: `det` None means no operator hand was found.
+
+    The stage stamp is taken when the message is complete (the pose included), so that the next hop's figure
+    is the bus's and not handpose's own work."""
     if det is None:
-        return Hand(header=h, detected=False, image_width=width, image_height=height)
+        return Hand(header=header.stamped(STAGE, seq, now), detected=False, image_width=width, image_height=height)
     px = np.asarray(det.landmarks_px, dtype=np.float32)
     if metric is None or metric.source is DepthSource.NONE:
         pose = invalid_pose(metric.reason if metric is not None and metric.reason else "no metric landmarks")
-        return Hand(header=h, detected=True, handedness=det.handedness, score=det.score, image_width=width,
-                    image_height=height, landmarks_px=Array.of(px), depth_source=DepthSource.NONE, pose=pose)
+        return Hand(header=header.stamped(STAGE, seq, now), detected=True, handedness=det.handedness,
+                    score=det.score, image_width=width, image_height=height, landmarks_px=Array.of(px),
+                    depth_source=DepthSource.NONE, pose=pose)
     pose = pose_from_points(metric.points_m, metric.valid, det.handedness)
     pts = np.where(metric.valid[:, None], metric.points_m, 0.0).astype(np.float32)
+    h = header.stamped(STAGE, seq, now)
     return Hand(header=h, detected=True, handedness=det.handedness, score=det.score, image_width=width,
                 image_height=height, landmarks_px=Array.of(px), landmarks_m=Array.of(pts),
                 valid=Array.of(metric.valid.astype(np.bool_)), depth_source=metric.source, pose=pose)
