@@ -84,13 +84,15 @@ def test_commands_at_a_steady_rate_status_and_liveliness_loss(mesh):
         hp = session.liveliness().declare_token(mesh.cfg.keys.alive("handpose"))
         pubs = {s: bus.publisher(s) for s in (Stream.HAND, Stream.GESTURE, Stream.TELEMETRY)}
         stop = threading.Event()
-        script = {"label": G.NONE, "pitch": 0.0}
+        script = {"label": G.NONE, "pitch": 0.0, "wobble": False}
 
         def perception() -> None:
             seq = 0
             while not stop.wait(1 / 30):
                 seq += 1
-                pose = PalmPose(valid=True, pitch=math.radians(script["pitch"]), position=[0, 0, 0.5])
+                # a wobbling hand changes the demand every frame
+                pitch = script["pitch"] + (2.0 * (-1) ** seq if script["wobble"] else 0.0)
+                pose = PalmPose(valid=True, pitch=math.radians(pitch), position=[0, 0, 0.5])
                 pubs[Stream.HAND].put(Hand(header=new_header("t", seq), detected=True, score=0.9,
                                            landmarks_px=PIXELS, pose=pose))
                 pubs[Stream.GESTURE].put(Gesture(header=new_header("t", seq), label=script["label"],
@@ -117,6 +119,23 @@ def test_commands_at_a_steady_rate_status_and_liveliness_loss(mesh):
             assert flew.wait(3), f"never flew forward; last {cmds[-1][1]}"
             st = _status(session, mesh.cfg.keys.status("arbiter"))
             assert st.details["mode"] == "CONTROL" and st.details["last_action"] == "control"
+
+            # hands that change the demand at 30 Hz carry the stream: the steady tick adds no repeats of them,
+            # and the stream still never pauses longer than its period
+            script["wobble"] = True
+            time.sleep(0.3)
+            w0 = time.monotonic()
+            time.sleep(1.5)
+            with lock:
+                window = [(t, c) for t, c in cmds if w0 <= t <= w0 + 1.5]
+            repeats = sum(a.setpoint == b.setpoint for (_, a), (_, b) in zip(window, window[1:]))
+            gaps = np.diff([t for t, _ in window])
+            print(f"wobbling hand: {len(window) / 1.5:.1f} commands/s, {repeats} repeats, largest gap "
+                  f"{gaps.max() * 1000:.0f} ms")
+            assert len(window) >= 30, "the hands' commands did not come through"
+            assert repeats <= 3, f"{repeats} repeated set-points in 1.5 s: the tick repeats what hands just sent"
+            assert gaps.max() < 0.1
+            script["wobble"] = False
             t0 = time.monotonic()
             hp.undeclare()
             assert hovered.wait(2), "no hover after the handpose liveliness went"

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import math
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -48,8 +50,12 @@ def setup(ctx: ServiceContext) -> None:
     pub = ctx.publisher(Stream.COMMAND)
     ctx.log.info("grammar %s: %d rules", grammar.source, len(grammar.rules))
 
+    period = 1.0 / cfg.rate_hz
+    last_published = [-math.inf]  # monotonic
+
     def publish_locked() -> None:
         pub.put(core.command(ctx.next_seq()))
+        last_published[0] = time.monotonic()
 
     def feed(fn: Any) -> Any:
         def handler(msg: Any) -> None:
@@ -77,11 +83,24 @@ def setup(ctx: ServiceContext) -> None:
     alive_sub = ctx.bus.session.liveliness().declare_subscriber(keys.all_alive, on_alive, history=True)
     ctx.on_stop(alive_sub.undeclare)
 
-    def tick() -> None:
-        with lock:
-            publish_locked()
+    def steady() -> None:
+        # The steady rate counts every Command, whatever sent it: while hands change the demand 30 times a
+        # second the tick has nothing to add, and repeating one would only write a duplicate set-point. So it
+        # fires a full period after the latest Command; the gap between two never exceeds the period.
+        while True:
+            with lock:
+                now = time.monotonic()
+                if now >= last_published[0] + period:
+                    try:
+                        publish_locked()
+                    except Exception as e:  # a steady stream matters more than one failed put
+                        ctx.counters.error(ctx.log, "command", e)
+                        last_published[0] = now
+                due = last_published[0] + period
+            if ctx.stop.wait(max(0.0, due - time.monotonic())):
+                return
 
-    ctx.every(1.0 / cfg.rate_hz, tick, "command")
+    ctx.thread(steady, "command")
 
     def details() -> dict[str, Any]:
         with lock:
