@@ -124,3 +124,36 @@ def test_the_baseline_flies_the_pipelines_sim_once_the_services_have_gone(tmp_pa
         assert writes and {w.connection for w in writes} == {2}, {w.connection for w in writes}
         assert sum(not w.is_zero() for w in writes) >= len(out.glass_s)
         assert rig.procs["sim"].proc.poll() is None, "the sim died under the baseline's link"
+
+
+def test_with_rounds_the_ratio_is_the_median_of_the_rounds_and_one_burst_does_not_decide():
+    from services.bench.e2e import (
+        Baseline,
+        PipelineResult,
+        merge_baselines,
+        merge_results,
+        report,
+        round_ratio,
+    )
+
+    def run(glass_ms: float, n: int = 30) -> PipelineResult:
+        t0 = [100.0 + i / 30 for i in range(n)]
+        traces = [Trace(capture=t, stamps={"capture": t, "handpose": t + 0.012, "arbiter": t + 0.013},
+                        written=t + glass_ms / 1000) for t in t0]
+        return PipelineResult(traces, 1.0, n, n, cpu={"handpose": 0.8})
+
+    # round 2's pipeline was hit by someone else's load: its ratio alone would fail the target
+    rounds = [(run(16.0), Baseline([0.0140] * 30, [0.012] * 30)), (run(30.0), Baseline([0.0141] * 30, [0.012] * 30)),
+              (run(16.1), Baseline([0.0142] * 30, [0.012] * 30))]
+    ratios = [round_ratio(r, b) for r, b in rounds]
+    assert ratios[1] > 2 and all(abs(r - 1.14) < 0.01 for r in (ratios[0], ratios[2]))
+    lines: list[str] = []
+    fig = report(merge_results([r for r, _ in rounds]), merge_baselines([b for _, b in rounds]), 30.0,
+                 say=lines.append, round_ratios=ratios)
+    assert fig["ratio_median"] == pytest.approx(sorted(ratios)[1])
+    assert fig["targets"]["median <= 1.15x one process"] is True
+    assert fig["ratio_pooled"] == pytest.approx(16.1 / 14.1, abs=0.01)  # pooled medians, printed beside it
+    assert any("median of 3 rounds" in ln for ln in lines)
+    # one round: the plain ratio of its medians
+    one = report(rounds[1][0], rounds[1][1], 30.0, say=lines.append, round_ratios=ratios[1:2])
+    assert one["ratio_median"] == pytest.approx(ratios[1]) and one["targets"]["median <= 1.15x one process"] is False

@@ -148,6 +148,16 @@ class PipelineResult:
     load: float = float("nan")  # the machine's 1-minute load average at the end of the run
 
 
+def merge_results(parts: list[PipelineResult]) -> PipelineResult:
+    """Several rounds' pipeline figures as one: samples and counts pooled, CPU shares averaged, the state
+    (statuses, memory, vehicle, load) of the last round."""
+    last = parts[-1]
+    cpu = {s: statistics.fmean(p.cpu[s] for p in parts if s in p.cpu) for s in last.cpu}
+    return PipelineResult([t for p in parts for t in p.traces], sum(p.seconds for p in parts),
+                          sum(p.frames_published for p in parts), sum(p.commands for p in parts),
+                          statuses=last.statuses, rss_mb=last.rss_mb, cpu=cpu, vehicle=last.vehicle, load=last.load)
+
+
 def cpu_seconds(pid: int) -> float:
     """User + system CPU time of a process so far, seconds (Linux /proc)."""
     try:
@@ -324,6 +334,17 @@ class Baseline:
     models_s: list[float]  # the hand models' time per frame
 
 
+def merge_baselines(parts: list[Baseline]) -> Baseline:
+    return Baseline([v for p in parts for v in p.glass_s], [v for p in parts for v in p.models_s])
+
+
+def round_ratio(res: PipelineResult, base: Baseline) -> float:
+    """One round's glass-to-MAVLink median over its baseline's."""
+    g = summary_ms([t.written - t.capture for t in res.traces])
+    b = summary_ms(base.glass_s)
+    return g["median"] / b["median"] if g.get("n") and b.get("n") else float("nan")
+
+
 def baseline(frames_dir: Path, fps: float, seconds: float, min_confidence: float = 0.5,
              tap: MavlinkTap | None = None) -> Baseline:
     """The same stages with direct calls in one process; glass-to-MAVLink of each frame that set a demand.
@@ -465,11 +486,16 @@ def stage_figures(traces: list[Trace]) -> dict[str, dict[str, float]]:
 
 
 def report(res: PipelineResult, base: Baseline | None, fps: float, base_load: float = float("nan"),
-           say=say) -> dict[str, Any]:
+           say=say, round_ratios: list[float] | None = None) -> dict[str, Any]:
+    """The figures of a run; with `round_ratios` (several rounds, each pipeline then baseline) the ratio that
+    counts is their median: a burst of load from outside that hits one round's pipeline or baseline moves
+    that round's ratio, not the verdict."""
     glass = [t.written - t.capture for t in res.traces]
     g = summary_ms(glass)
     b = summary_ms(base.glass_s if base is not None else [])
-    ratio = (g["median"] / b["median"]) if g.get("n") and b.get("n") else float("nan")
+    pooled = (g["median"] / b["median"]) if g.get("n") and b.get("n") else float("nan")
+    finite = [r for r in (round_ratios or []) if math.isfinite(r)]
+    ratio = statistics.median(finite) if len(finite) > 1 else pooled
     frames_traced = len({t.capture for t in res.traces})
     # frames captured after this one while it was still on its way: 0 means nothing waited behind it
     in_flight = [math.floor((t.written - t.capture) * fps) for t in res.traces]
@@ -480,11 +506,16 @@ def report(res: PipelineResult, base: Baseline | None, fps: float, base_load: fl
     hp = (res.statuses.get("handpose") or {}).get("details", {})
     fl = (res.statuses.get("flightlink") or {}).get("details", {})
     say("")
-    say(f"omnirace bench e2e: {res.seconds:.0f} s at {fps:g} fps, 6 processes "
+    rounds = f" in {len(finite)} rounds" if len(finite) > 1 else ""
+    say(f"omnirace bench e2e: {res.seconds:.0f} s{rounds} at {fps:g} fps, 6 processes "
         "(capture -> handpose -> gesture -> arbiter -> flightlink -> sim)")
     say(f"  glass-to-MAVLink, pipeline     {fmt(g)}")
     say(f"  glass-to-MAVLink, one process  {fmt(b)}   (the same sim)")
-    say(f"  ratio at the median            {ratio:.2f}x")
+    if len(finite) > 1:
+        say(f"  ratio at the median            {ratio:.2f}x, the median of {len(finite)} rounds' "
+            f"({', '.join(f'{r:.2f}' for r in finite)}); pooled medians {pooled:.2f}x")
+    else:
+        say(f"  ratio at the median            {ratio:.2f}x")
     say("  per stage (pipeline; the set-point follows the hand, the gesture joins from the side):")
     for k, v in stages.items():
         say(f"    {k:28s} {fmt(v)}")
@@ -515,6 +546,7 @@ def report(res: PipelineResult, base: Baseline | None, fps: float, base_load: fl
     }
     say("  targets: " + "; ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in verdicts.items()))
     return {"fps": fps, "seconds": res.seconds, "glass_to_mavlink_ms": g, "baseline_ms": b, "baseline_models_ms": base_models, "ratio_median": ratio,
+            "ratio_pooled": pooled, "round_ratios": finite,
             "stages_ms": stages, "frames_captured_per_s": res.frames_published / res.seconds,
             "frames_traced_per_s": frames_traced / res.seconds, "commands_per_s": res.commands / res.seconds,
             "max_frames_in_flight": max(in_flight, default=0), "targets": verdicts, "statuses": res.statuses,
@@ -526,7 +558,11 @@ def main(argv: list[str] | None = None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--video", type=Path, default=DEFAULT_VIDEO, help="a video with one hand (default: %(default)s)")
     p.add_argument("--fps", type=float, default=30.0, help="capture rate (the video's frames replayed at it)")
-    p.add_argument("--seconds", type=float, default=20.0, help="measured time of each run (after a 2 s warm-up)")
+    p.add_argument("--seconds", type=float, default=10.0,
+                   help="measured time of each round's pipeline and baseline (after a 2 s warm-up each)")
+    p.add_argument("--rounds", type=int, default=3,
+                   help="rounds of pipeline then baseline, each with freshly started services; the ratio is the "
+                        "median of the rounds' (robust to a burst of load from outside hitting one of them)")
     p.add_argument("--min-confidence", type=float, default=0.5,
                    help="gesture threshold and grammar min_confidence for the run (the shipped 0.8 hovers on the "
                         "videos' hand with the current model)")
@@ -535,30 +571,38 @@ def main(argv: list[str] | None = None) -> int:
     ns = p.parse_args(argv)
     if not ns.video.is_file():
         p.exit(2, f"omnirace bench e2e: --video {ns.video}: no such file\n")
-    if not 1 <= ns.fps <= 120 or ns.seconds <= 0:
-        p.exit(2, "omnirace bench e2e: --fps must be 1..120 and --seconds positive\n")
+    if not 1 <= ns.fps <= 120 or ns.seconds <= 0 or not 1 <= ns.rounds <= 20:
+        p.exit(2, "omnirace bench e2e: --fps must be 1..120, --seconds positive and --rounds 1..20\n")
     logging.basicConfig(level=logging.WARNING)
     with tempfile.TemporaryDirectory(prefix="omnirace-e2e-") as tmp:
         frames = Path(tmp) / "frames"
         frames.mkdir()
         n = extract_frames(ns.video, frames)
         say(f"{n} frames of {ns.video.name}")
-        base: Baseline | None = None
+        parts: list[tuple[PipelineResult, Baseline | None]] = []
+        base_load = float("nan")
         try:
-            with pipeline(frames, ns.fps, ns.min_confidence) as (rig, _op, watch):
-                say(f"measuring {ns.seconds:g} s ...")
-                res = measure(rig, watch, ns.seconds)
-                if not ns.no_baseline:
-                    # the services go; the simulated copter stays in the air for the baseline to fly
-                    for name in SERVICES[:-1]:
-                        rig.procs[name].terminate()
-                    say(f"baseline: the same stages in one process, flying the same sim, {ns.seconds:g} s ...")
-                    base = baseline(frames, ns.fps, ns.seconds, ns.min_confidence, tap=rig.tap)
-                    base_load = os.getloadavg()[0]
+            for r in range(ns.rounds):
+                if ns.rounds > 1:
+                    say(f"round {r + 1} of {ns.rounds}")
+                with pipeline(frames, ns.fps, ns.min_confidence) as (rig, _op, watch):
+                    say(f"measuring {ns.seconds:g} s ...")
+                    res = measure(rig, watch, ns.seconds)
+                    base: Baseline | None = None
+                    if not ns.no_baseline:
+                        # the services go; the simulated copter stays in the air for the baseline to fly
+                        for name in SERVICES[:-1]:
+                            rig.procs[name].terminate()
+                        say(f"baseline: the same stages in one process, flying the same sim, {ns.seconds:g} s ...")
+                        base = baseline(frames, ns.fps, ns.seconds, ns.min_confidence, tap=rig.tap)
+                        base_load = os.getloadavg()[0]
+                    parts.append((res, base))
         except AssertionError as e:
             sys.stderr.write(f"omnirace bench e2e: the pipeline did not fly: {e}\n")
             return 1
-    figures = report(res, base, ns.fps, base_load if base is not None else float("nan"))
+    bases = [b for _, b in parts if b is not None]
+    figures = report(merge_results([r for r, _ in parts]), merge_baselines(bases) if bases else None, ns.fps,
+                     base_load, round_ratios=[round_ratio(r, b) for r, b in parts if b is not None])
     if ns.json is not None:
         ns.json.write_text(json.dumps(figures, indent=2, default=str))
     return 0
