@@ -25,7 +25,8 @@ NAME = "arbiter"
 @dataclass(frozen=True)
 class ArbiterConfig:
     bus: BusConfig = option(factory=BusConfig)
-    rate_hz: float = option(20.0, "Command publication rate, Hz (flightlink treats silence as failure: >= 20)")
+    rate_hz: float = option(20.0, "minimum Command rate, Hz: one goes out at least this often, besides one at "
+                                    "once whenever the output changes (flightlink treats silence as failure: >= 20)")
     grammar: Path | None = option(None, "gesture grammar TOML file (default: the one shipped with the arbiter)")
     takeoff_height: float = option(2.0, "take-off height when the grammar rule names none, metres")
     speed: int = option(1, "speed coefficient at start, 1..5 (the grammar's rock -> one..five changes it)")
