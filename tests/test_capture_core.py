@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -101,3 +102,45 @@ def test_build_frame_raw_and_jpeg_round_trip() -> None:
         build_frame("x", 1, bgr=bgr, depth=depth[:10])
     with pytest.raises(ValueError):
         build_frame("x", 1, bgr=bgr[..., 0])
+
+
+def test_a_recorded_frame_is_read_when_it_is_nearly_due_not_right_after_the_last_one() -> None:
+    import threading
+    import time
+    from types import SimpleNamespace
+
+    from services.capture.main import CaptureConfig, Capturer
+    from services.capture.sources import Captured
+
+    fps, n = 20.0, 8
+    reads: list[float] = []
+    puts: list[float] = []
+
+    class Source:  # a recording whose reads take 5 ms
+        name, recorded, nominal_fps = "fake", True, fps
+
+        def __init__(self) -> None:
+            self.i = 0
+
+        def read(self) -> Captured | None:
+            reads.append(time.monotonic())
+            time.sleep(0.005)
+            if self.i >= n:
+                return None
+            self.i += 1
+            return Captured(bgr=np.zeros((48, 64, 3), np.uint8), media_time=(self.i - 1) / fps)
+
+        def rewind(self) -> bool:
+            return False
+
+    stop = threading.Event()
+    pub = SimpleNamespace(matching=True, put=lambda frame: puts.append(time.monotonic()))
+    ctx = SimpleNamespace(stop=stop, log=logging.getLogger("test"))
+    Capturer(ctx, CaptureConfig(wait_subscriber_s=0), Source(), pub).run()
+    assert len(puts) == n
+    period = 1 / fps
+    # from the second frame on, the read starts about one read's time (plus margin) before the frame is due,
+    # so the whole period after a publish is left to the frame's consumers
+    for prev_put, read in zip(puts[:-1], reads[1:n], strict=True):
+        assert read - prev_put > period - 0.025, (read - prev_put)
+    assert all(b - a == pytest.approx(period, abs=0.01) for a, b in zip(puts[:-1], puts[1:], strict=True))

@@ -89,7 +89,10 @@ def test_video_through_capture_and_handpose(video: str, backend: str, mesh: Mesh
     # published at the video's own rate, not as fast as possible
     span = frames[-1].header.capture_time - frames[0].header.capture_time
     assert 0.8 * (n_frames - 1) / fps < span < 2.0 * (n_frames - 1) / fps, span
-    assert len(hands) >= 0.8 * len(frames), f"{len(hands)} hands for {len(frames)} frames"
+    # latest-only: a frame that arrives while the models still work on the last one replaces it. MediaPipe Tasks
+    # runs on one thread, ~30 ms per 1280x720 frame here against a 33 ms period, so under load it skips more
+    keeps_up = 0.8 if backend == "litert" else 0.5
+    assert len(hands) >= keeps_up * len(frames), f"{len(hands)} hands for {len(frames)} frames"
     seqs = [h.header.seq for h in hands]
     times = [h.header.capture_time for h in hands]
     assert all(b > a for a, b in zip(seqs, seqs[1:], strict=False)), "hands out of order"

@@ -104,6 +104,28 @@ class Pacer:
         return now - self.due(media_t) > period
 
 
+class ReadAhead:
+    """When to start reading a recorded frame: just early enough to have it at its due time.
+
+    Reading it right after publishing the previous one (decoding a video frame or an image file takes ~1 ms at
+    848x480) would run on a core that handpose needs for that previous frame; a camera's driver, which this
+    stands in for, delivers a frame when it is due. The lead is a margin over the slowest recent read.
+    """
+
+    def __init__(self, n: int = 30, margin_s: float = 0.002):
+        self._reads: deque[float] = deque(maxlen=n)
+        self.margin_s = margin_s
+
+    def add(self, seconds: float) -> None:
+        self._reads.append(seconds)
+
+    def lead(self, period: float) -> float:
+        """Seconds before a frame's due time to start reading it (never more than a period)."""
+        if not self._reads:
+            return period
+        return min(period, 1.5 * max(self._reads) + self.margin_s)
+
+
 class RateStats:
     """Frames per second over a sliding window, plus totals, for `ServiceStatus.details`."""
 

@@ -19,6 +19,7 @@ from services.capture.core import (
     SOURCE_SYNTAX,
     Pacer,
     RateStats,
+    ReadAhead,
     SourceSpec,
     build_frame,
     gap_drops,
@@ -82,6 +83,7 @@ class Capturer:
         self.ctx, self.cfg, self.source, self.pub = ctx, cfg, source, pub
         self.stats = RateStats()
         self.pacer = Pacer()
+        self.reads = ReadAhead()
         self.period = 1.0 / source.nominal_fps
         self.ended = False
         self.loops = 0
@@ -111,9 +113,17 @@ class Capturer:
         stop = self.ctx.stop
         paced = self.source.recorded and self.cfg.realtime
         prev_t: float | None = None
+        next_due: float | None = None  # monotonic; the next recorded frame's, as the last one's due + a period
         while not stop.is_set():
+            if paced and next_due is not None:
+                early = next_due - self.reads.lead(self.period) - time.monotonic()
+                if early > 0 and stop.wait(early):
+                    return
+            t_read = time.monotonic()
             cap = self.source.read()
+            self.reads.add(time.monotonic() - t_read)
             if cap is None:
+                next_due = None
                 if self.cfg.loop and self.source.rewind():
                     self.pacer.restart()
                     with self._lock:
@@ -135,8 +145,11 @@ class Capturer:
                 if self.pacer.late(cap.media_time, self.period):
                     with self._lock:
                         self.stats.drop()  # behind real time: skip rather than drift
+                    next_due = None
                     continue
-                delay = self.pacer.due(cap.media_time) - time.monotonic()
+                due = self.pacer.due(cap.media_time)
+                next_due = due + self.period / self.pacer.speed
+                delay = due - time.monotonic()
                 if delay > 0 and stop.wait(delay):
                     return
             self.publish(cap)
