@@ -128,7 +128,7 @@ def test_commands_at_a_steady_rate_status_and_liveliness_loss(mesh):
             time.sleep(1.5)
             with lock:
                 window = [(t, c) for t, c in cmds if w0 <= t <= w0 + 1.5]
-            repeats = sum(a.setpoint == b.setpoint for (_, a), (_, b) in zip(window, window[1:]))
+            repeats = sum(a.setpoint == b.setpoint for (_, a), (_, b) in zip(window[:-1], window[1:], strict=True))
             gaps = np.diff([t for t, _ in window])
             print(f"wobbling hand: {len(window) / 1.5:.1f} commands/s, {repeats} repeats, largest gap "
                   f"{gaps.max() * 1000:.0f} ms")

@@ -10,7 +10,12 @@ the autopilot" a TCP tap between flightlink and the sim that time-stamps each SE
 its bytes arrive and matches it to its Command by value. The same stages are then run in one process with
 direct calls as the baseline: no bus, the same video at the same rate, set-points written to the same
 simulated copter through the same tap once the services have stopped (the autopilot's stand-in shares the
-machine in both runs, as it must: on a real flight it has its own). Both run handpose as OMNIRACE_* says (e.g. OMNIRACE_LANDMARK_MODEL=lite for the lite model).
+machine in both runs, as it must: on a real flight it has its own). Both run handpose as OMNIRACE_* says
+(e.g. OMNIRACE_LANDMARK_MODEL=lite for the lite model).
+
+A run is several rounds of pipeline then baseline, each round with freshly started services; the ratio is the
+median of the rounds' ratios, so that a burst of load from outside (a shared machine) that lands on one half of
+one round does not decide it. The pooled medians are printed beside it.
 """
 
 from __future__ import annotations
