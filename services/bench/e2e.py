@@ -401,8 +401,7 @@ def baseline(frames_dir: Path, fps: float, seconds: float, min_confidence: float
     from services.flightlink.mavlink_io import STREAMS_HZ
 
     gcore = GestureCore(Classifier.load(), min_confidence)
-    own = tap is None
-    drain = _Drain() if own else None
+    drain = _Drain() if tap is None else None
     if drain is not None:
         tap = MavlinkTap(drain.port)
     assert tap is not None
