@@ -116,7 +116,7 @@ class Capturer:
         next_due: float | None = None  # monotonic; the next recorded frame's, as the last one's due + a period
         while not stop.is_set():
             if paced and next_due is not None:
-                early = next_due - self.reads.lead(self.period) - time.monotonic()
+                early = next_due - self.reads.lead(self.period / self.pacer.speed) - time.monotonic()
                 if early > 0 and stop.wait(early):
                     return
             t_read = time.monotonic()
