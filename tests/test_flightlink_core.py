@@ -3,6 +3,8 @@ action procedures against the simulated copter's core (in process, no MAVLink)."
 
 from __future__ import annotations
 
+import dataclasses
+import enum
 import math
 
 from common.messages import Action, Command, CommandSource, LinkState, Setpoint
@@ -250,3 +252,8 @@ def test_a_vehicle_state_copy_does_not_change_with_the_original():
     s.armed = False
     assert c.position_ned == [1.0, 2.0, -3.0] and len(c.attitude) == 3
     assert c.texts_since(0.0) == ["PreArm: hello"] and c.armed
+    # a mutable field added later must be copied too, not shared with the reader thread's live state
+    for f in dataclasses.fields(VehicleState):
+        v = getattr(s, f.name)
+        if not isinstance(v, int | float | str | bool | enum.Enum):
+            assert getattr(c, f.name) is not v, f"VehicleState.copy() shares {f.name}"
