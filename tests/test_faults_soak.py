@@ -78,23 +78,6 @@ def test_soak_smoke_every_service_survives_and_frames_reach_the_wire():
 
 
 @pytest.mark.slow
-def test_single_process_baseline_traces_frames_to_mavlink_writes(tmp_path, shared):
-    why = missing_models(handpose=True)
-    if why:
-        pytest.skip(why)
-    from services.bench.e2e import baseline, extract_frames
-
-    frames = tmp_path / "frames"
-    frames.mkdir()
-    n = extract_frames(shared / "videos" / "samples_hand_landmarker_test_video.mp4", frames, limit=90)
-    assert n == 90
-    out = baseline(frames, 30.0, 3.0)
-    assert out.glass_s, "the one-process baseline wrote no set-point"
-    assert all(0 < v < 1.0 for v in out.glass_s)
-    assert len(out.models_s) >= 60 and all(0 < v < 1.0 for v in out.models_s)
-
-
-@pytest.mark.slow
 def test_the_baseline_flies_the_pipelines_sim_once_the_services_have_gone(tmp_path, shared, mesh):
     why = missing_models(handpose=True)
     if why:
@@ -117,13 +100,19 @@ def test_the_baseline_flies_the_pipelines_sim_once_the_services_have_gone(tmp_pa
         for name in ("gesture", "arbiter", "flightlink"):
             rig.procs[name].terminate()
         t0 = time.time()
-        out = baseline(frames, 30.0, 2.0, tap=tap)
+        out = baseline(frames, 30.0, 3.0, tap)
         assert out.glass_s, "the baseline wrote no set-point"
+        assert all(0 < v < 1.0 for v in out.glass_s)
+        # the 3 s after the warm-up at 30 fps, each frame's models timed
+        assert len(out.models_s) >= 60 and all(0 < v < 1.0 for v in out.models_s)
         writes = tap.since(t0)
         # a second connection through the rig's tap: the bytes went to the same simulated copter
         assert writes and {w.connection for w in writes} == {2}, {w.connection for w in writes}
         assert sum(not w.is_zero() for w in writes) >= len(out.glass_s)
         assert rig.procs["sim"].proc.poll() is None, "the sim died under the baseline's link"
+        # flightlink's own shell wrote them: its counters saw every one, its probe timed them
+        assert out.flightlink["mavlink"]["sent"] >= len(out.glass_s)
+        assert out.flightlink["cmd_to_mavlink_ms"]["n"] >= len(out.glass_s)
 
 
 def test_with_rounds_the_ratio_is_the_median_of_the_rounds_and_one_burst_does_not_decide():
@@ -157,3 +146,32 @@ def test_with_rounds_the_ratio_is_the_median_of_the_rounds_and_one_burst_does_no
     # one round: the plain ratio of its medians
     one = report(rounds[1][0], rounds[1][1], 30.0, say=lines.append, round_ratios=ratios[1:2])
     assert one["ratio_median"] == pytest.approx(ratios[1]) and one["targets"]["median <= 1.15x one process"] is False
+
+
+def test_the_tap_times_set_points_by_their_arrival_not_by_when_its_thread_reads_them():
+    """A tap thread that waits for the GIL reads late; the set-point's time must not move with it."""
+    import socket
+    import time
+
+    from services.bench.flying import recv_stamped, stamp_arrivals
+
+    def late_read(stamped: bool) -> tuple[float, float, float]:
+        with socket.create_server(("127.0.0.1", 0)) as server:
+            client = socket.create_connection(server.getsockname())
+            peer, _ = server.accept()
+            with client, peer:
+                if stamped:
+                    stamp_arrivals(peer)
+                t_sent = time.time()
+                client.sendall(b"set-point")
+                time.sleep(0.05)  # the reader is busy elsewhere while the bytes wait in its socket
+                t_read = time.time()
+                data, t = recv_stamped(peer)
+                assert data == b"set-point"
+                return t_sent, t, t_read
+
+    t_sent, t, t_read = late_read(stamped=True)
+    assert t_sent - 0.001 <= t <= t_sent + 0.02 < t_read, (t - t_sent, t_read - t_sent)
+    # without the kernel's stamp all it can tell is when it read them
+    t_sent, t, t_read = late_read(stamped=False)
+    assert t >= t_read

@@ -6,12 +6,14 @@ rock -> thumbs_up); then the video's open hand flies it. The arbiter runs with n
 changes the demand: each frame's set-point then goes out at once and can be found on the wire by its value.
 
 Where the times come from: each message's `Header.stamps` (the time each stage finished), and for "written to
-the autopilot" a TCP tap between flightlink and the sim that time-stamps each SET_POSITION_TARGET_LOCAL_NED as
-its bytes arrive and matches it to its Command by value. The same stages are then run in one process with
-direct calls as the baseline: no bus, the same video at the same rate, set-points written to the same
-simulated copter through the same tap once the services have stopped (the autopilot's stand-in shares the
-machine in both runs, as it must: on a real flight it has its own). Both run handpose as OMNIRACE_* says
-(e.g. OMNIRACE_LANDMARK_MODEL=lite for the lite model).
+the autopilot" a TCP tap between flightlink and the sim that matches each SET_POSITION_TARGET_LOCAL_NED to its
+Command by value, timed by the kernel's receive stamp on the tap's socket (not by the tap's thread, which
+would add the bench process's own scheduling to both figures). The same stages are then run in one process
+with direct calls as the baseline: no bus, each service's own code (flightlink's shell included: its gate,
+its MAVLink reader and its set-point and Telemetry loops), the same video at the same rate, set-points written
+to the same simulated copter through the same tap once the services have stopped (the autopilot's stand-in
+shares the machine in both runs, as it must: on a real flight it has its own). Both run handpose and
+flightlink as OMNIRACE_* says (e.g. OMNIRACE_LANDMARK_MODEL=lite for the lite model).
 
 A run is several rounds of pipeline then baseline, each round with freshly started services; the ratio is the
 median of the rounds' ratios, so that a burst of load from outside (a shared machine) that lands on one half of
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import json
 import logging
 import math
@@ -29,14 +32,17 @@ import os
 import statistics
 import sys
 import tempfile
+import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from common.bus import Counters
+from common.keys import Stream
 from common.messages import Command, Telemetry
 from services.bench.flying import MavlinkTap, SetpointWrite, arm_and_take_off, enter_control
 from services.bench.rig import BenchMesh, Rig
@@ -279,68 +285,39 @@ def _published(rig: Rig, service: str) -> int:
 # the single-process baseline
 
 
-class _Drain:
-    """A TCP server that reads and discards what one client sends: the autopilot end of a baseline run alone."""
+class _InProcess:
+    """What flightlink's shell needs of its service context, with direct calls in place of the bus: its
+    Telemetry goes straight to `on_telemetry` (the one-process arbiter)."""
 
-    def __init__(self) -> None:
-        import socket
-        import threading
+    def __init__(self, on_telemetry: Callable[[Telemetry], None]) -> None:
+        self.log = logging.getLogger("omnirace.bench.e2e.flightlink")
+        self.stop = threading.Event()
+        self.counters = Counters()
+        self._seq = itertools.count(1)
+        self._on_telemetry = on_telemetry
 
-        self.server = socket.socket()
-        self.server.bind(("127.0.0.1", 0))
-        self.server.listen(1)
-        self.port = self.server.getsockname()[1]
+    def next_seq(self) -> int:
+        return next(self._seq)
 
-        def drain() -> None:
-            with contextlib.suppress(OSError):
-                peer, _ = self.server.accept()
-                with peer:
-                    while peer.recv(65536):
-                        pass
+    def publisher(self, stream: Stream) -> _InProcess:
+        if stream is not Stream.TELEMETRY:
+            raise ValueError(f"the one-process flightlink publishes Telemetry only, not {stream.value}")
+        return self
 
-        threading.Thread(target=drain, daemon=True).start()
-
-    def close(self) -> None:
-        with contextlib.suppress(OSError):
-            self.server.close()
-
-
-class _SocketLink:
-    """The baseline's MAVLink link: one TCP socket that pymavlink writes to; what the autopilot sends back is
-    read and dropped on a thread (the streams flightlink asks for keep the sim as busy as in the pipeline)."""
-
-    def __init__(self, port: int) -> None:
-        import socket
-        import threading
-
-        self.sock = socket.create_connection(("127.0.0.1", port))
-        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-
-        def drain() -> None:
-            with contextlib.suppress(OSError):
-                while self.sock.recv(65536):
-                    pass
-
-        threading.Thread(target=drain, daemon=True).start()
-
-    def write(self, buf: bytes) -> None:
-        self.sock.sendall(buf)
-
-    def close(self) -> None:
-        with contextlib.suppress(OSError):
-            self.sock.shutdown(2)
-        with contextlib.suppress(OSError):
-            self.sock.close()
+    def put(self, msg: Telemetry) -> None:
+        self._on_telemetry(msg)
 
 
 @dataclass
 class Baseline:
     glass_s: list[float]  # glass-to-MAVLink of each frame that set a demand
     models_s: list[float]  # the hand models' time per frame
+    flightlink: dict[str, Any] = field(default_factory=dict)  # the one-process flightlink's status details
 
 
 def merge_baselines(parts: list[Baseline]) -> Baseline:
-    return Baseline([v for p in parts for v in p.glass_s], [v for p in parts for v in p.models_s])
+    return Baseline([v for p in parts for v in p.glass_s], [v for p in parts for v in p.models_s],
+                    parts[-1].flightlink)
 
 
 def round_ratio(res: PipelineResult, base: Baseline) -> float:
@@ -350,28 +327,27 @@ def round_ratio(res: PipelineResult, base: Baseline) -> float:
     return g["median"] / b["median"] if g.get("n") and b.get("n") else float("nan")
 
 
-def baseline(frames_dir: Path, fps: float, seconds: float, min_confidence: float = 0.5,
-             tap: MavlinkTap | None = None) -> Baseline:
+def baseline(frames_dir: Path, fps: float, seconds: float, tap: MavlinkTap, min_confidence: float = 0.5) -> Baseline:
     """The same stages with direct calls in one process; glass-to-MAVLink of each frame that set a demand.
 
-    With `tap` (the rig's, relaying to its simulated copter once flightlink has gone) the set-points fly the
-    same copter as the pipeline's did, so the autopilot's stand-in shares the machine in both runs; without,
-    they go to a socket that discards them. Either way they pass a TCP tap like the pipeline's and are timed
-    where they arrive, so both figures end at the same point: the bytes handed to the autopilot's link.
+    Each stage is the service's own code: capture's frame building, handpose's tracker, the arbiter and the
+    gesture core, and flightlink's shell (its gate, the vehicle state from its MAVLink reader, its set-point
+    and Telemetry loops) with Telemetry handed to the arbiter by a call. Its link goes through `tap` (the
+    rig's, relaying to the simulated copter the pipeline flew, once the services have gone), so the autopilot's
+    stand-in shares the machine in both runs and both figures end at the same point: the bytes reaching the
+    autopilot's link. The copter must be flying in GUIDED.
     """
     os.environ.setdefault("MAVLINK20", "1")
     import cv2
-    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+    from common.config import load
     from common.messages import Gesture, GestureLabel, LinkState
     from services.arbiter.control import ControlMapping
     from services.arbiter.core import Arbiter, SafetyRules
     from services.arbiter.grammar import load_grammar
-    from services.capture.core import build_frame, resolve_intrinsics
-    from services.flightlink.core import Limits, clamp_setpoint
-    from services.gesture.core import Classifier, GestureCore
-    from services.handpose.main import HandposeConfig, HandTracker, open_landmarker
-    from services.handpose.models import resolve_model_path
+    from services.capture.core import resolve_intrinsics
+    from services.flightlink.core import GUIDED, clamp_setpoint
+    from services.flightlink.main import Flightlink, FlightlinkConfig
 
     images = [cv2.imread(str(p)) for p in sorted(frames_dir.glob("*.bmp"))]
     h, w = images[0].shape[:2]
@@ -381,43 +357,93 @@ def baseline(frames_dir: Path, fps: float, seconds: float, min_confidence: float
     def clock() -> float:
         return time.monotonic() + offset[0]
 
-    arb = Arbiter(load_grammar(bench_grammar(frames_dir.parent, min_confidence)), ControlMapping(dead_zone_deg=0.0, dead_zone_depth_m=0.0),
+    arb = Arbiter(load_grammar(bench_grammar(frames_dir.parent, min_confidence)),
+                  ControlMapping(dead_zone_deg=0.0, dead_zone_depth_m=0.0),
                   SafetyRules(control_timeout_s=120, stale_land_s=300, lost_land_s=300), clock=clock)
+    lock = threading.Lock()  # the arbiter: the loop and flightlink's Telemetry timer both call it
 
-    def tele() -> Telemetry:
-        return Telemetry(link=LinkState.CONNECTED, armed=True, mode="GUIDED", airborne=True, has_position=True)
+    def on_telemetry(t: Telemetry) -> None:
+        with lock:
+            arb.on_telemetry(t)
 
-    arb.service_alive("flightlink", True)
-    arb.on_telemetry(tele())
-    # rock -> thumbs_up, each held past the grammar's hold on the arbiter's clock (no waiting in real time)
-    for label in (GestureLabel.ROCK, GestureLabel.THUMBS_UP):
-        for _ in range(20):
-            offset[0] += 1 / 30
-            arb.on_telemetry(tele())
-            arb.on_gesture(Gesture(label=label, confidence=0.99, hand_detected=True))
-    if arb.phase.name != "CONTROL":
-        raise RuntimeError(f"baseline arbiter not in CONTROL: {arb.phase.name} ({arb.note})")
+    # flightlink as the pipeline's runs it: its defaults and the OMNIRACE_* environment, linked through the tap
+    fcfg = load(FlightlinkConfig, ["--link", tap.link], "omnirace bench e2e (baseline flightlink)", "")
+    ctx = _InProcess(on_telemetry)
+    fl = Flightlink(ctx, fcfg)  # type: ignore[arg-type]  # the context's Telemetry is a call, not the bus
+    fl.ap.start()
+    loops = [threading.Thread(target=fl.setpoint_thread, name="setpoints", daemon=True)]
+    try:
+        if not fl.ap.wait_until(lambda s: s.link is LinkState.CONNECTED and s.armed and s.airborne
+                                and s.mode == GUIDED, 15.0):
+            s = fl.ap.snapshot()
+            raise RuntimeError(f"baseline: the copter is not flying in GUIDED (link {s.link.value}, armed "
+                               f"{s.armed}, airborne {s.airborne}, mode {s.mode!r})")
+        fl.publish_telemetry()  # the vehicle's state, to the arbiter (a call that takes the lock)
+        with lock:
+            arb.service_alive("flightlink", True)
+            # rock -> thumbs_up, each held past the grammar's hold on the arbiter's clock (no waiting in real time)
+            for label in (GestureLabel.ROCK, GestureLabel.THUMBS_UP):
+                for _ in range(20):
+                    offset[0] += 1 / 30
+                    arb.on_gesture(Gesture(label=label, confidence=0.99, hand_detected=True))
+            if arb.phase.name != "CONTROL":
+                raise RuntimeError(f"baseline arbiter not in CONTROL: {arb.phase.name} ({arb.note})")
+            first = arb.command(0)
+        # a command before flightlink's loops start: with none, its silence rule would take the flying copter
+        # for one whose arbiter had gone and land it
+        fl.on_command(first)
 
-    from services.flightlink.mavlink_io import STREAMS_HZ
+        def telemetry() -> None:
+            period = 1.0 / fcfg.telemetry_hz
+            next_t = time.monotonic()
+            while not ctx.stop.wait(max(0.0, next_t - time.monotonic())):
+                fl.publish_telemetry()
+                next_t += period
+
+        loops.append(threading.Thread(target=telemetry, name="telemetry", daemon=True))
+        for t in loops:
+            t.start()
+        sent, models_s = _fly(images, intr, fps, seconds, arb, lock, fl, min_confidence,
+                              lambda sp: clamp_setpoint(sp, fcfg.limits))
+        if sent:  # the last set-point reaches the tap
+            last_t, last_key = sent[-1]
+            tap.until("the baseline's last set-point", lambda w: value_key(w.forward, w.right, w.down, w.yaw_rate)
+                      == last_key, after=last_t, timeout=2.0)
+    finally:
+        ctx.stop.set()
+        for t in loops:
+            if t.is_alive():
+                t.join(2.0)
+        details = fl.details()
+        fl.stop()
+    writes = tap.since(sent[0][0] if sent else 0.0)
+    out: list[float] = []
+    i = 0
+    for capture_time, key in sent:  # in order: each frame's first write of its values after its capture
+        while i < len(writes) and (writes[i].t < capture_time or
+                                   value_key(writes[i].forward, writes[i].right, writes[i].down,
+                                             writes[i].yaw_rate) != key):
+            i += 1
+        if i < len(writes):
+            out.append(writes[i].t - capture_time)
+            i += 1
+    return Baseline(out, models_s, details)
+
+
+def _fly(images: list[Any], intr: Any, fps: float, seconds: float, arb: Any, lock: threading.Lock, fl: Any,
+         min_confidence: float, clamp: Callable[[Any], Any]) -> tuple[list[tuple[float, tuple[float, ...]]], list[float]]:
+    """The baseline's loop: each frame through the stages at `fps` for `seconds` after a 2 s warm-up;
+    returns (capture time, set-point values) of each frame that set a CONTROL demand, and the models' times."""
+    from common.config import load
+    from services.capture.core import build_frame
+    from services.gesture.core import Classifier, GestureCore
+    from services.handpose.main import HandposeConfig, HandTracker, open_landmarker
+    from services.handpose.models import resolve_model_path
 
     gcore = GestureCore(Classifier.load(), min_confidence)
-    drain = _Drain() if tap is None else None
-    if drain is not None:
-        tap = MavlinkTap(drain.port)
-    assert tap is not None
-    link = _SocketLink(tap.port)
-    mav = mavlink2.MAVLink(link, srcSystem=255, srcComponent=mavlink2.MAV_COMP_ID_MISSIONPLANNER)
-    for msg_id, hz in STREAMS_HZ.items():
-        mav.command_long_send(1, 1, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 1e6 / hz, 0, 0, 0, 0, 0)
-    mask = (mavlink2.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_Y_IGNORE
-            | mavlink2.POSITION_TARGET_TYPEMASK_Z_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_AX_IGNORE
-            | mavlink2.POSITION_TARGET_TYPEMASK_AY_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_AZ_IGNORE
-            | mavlink2.POSITION_TARGET_TYPEMASK_YAW_IGNORE)
-    sent: list[tuple[float, tuple[float, ...]]] = []  # capture time, set-point values of each frame measured
-    models_s: list[float] = []  # the hand models' time of each frame measured
+    sent: list[tuple[float, tuple[float, ...]]] = []
+    models_s: list[float] = []
     period = 1.0 / fps
-    from common.config import load
-
     # the settings the pipeline's handpose process runs with: its defaults and the OMNIRACE_* environment
     cfg = load(HandposeConfig, [], "omnirace bench e2e (baseline handpose)", "")
     with open_landmarker(cfg, resolve_model_path(cfg.hand_model, cfg.landmark_model.value)) as lm:
@@ -436,38 +462,22 @@ def baseline(frames_dir: Path, fps: float, seconds: float, min_confidence: float
             capture_time = time.time()
             frame = build_frame("baseline", seq, bgr=img, intrinsics=intr, capture_time=capture_time)
             hand = tracker.process(frame)
-            if time.monotonic() > warm_until:
+            warm = time.monotonic() > warm_until
+            if warm:
                 models_s.append(lm.last_call_s)
-            arb.on_telemetry(tele())
-            changed = arb.on_hand(hand)
-            cmd = arb.command(seq)
-            if changed and arb.phase.name == "CONTROL" and not cmd.setpoint.is_zero():
-                sp = clamp_setpoint(cmd.setpoint, Limits())
-                mav.set_position_target_local_ned_send(0, 1, 1, mavlink2.MAV_FRAME_BODY_OFFSET_NED, mask, 0, 0, 0,
-                                                       sp.forward, sp.right, sp.down, 0, 0, 0, 0, sp.yaw_rate)
-                if time.monotonic() > warm_until:
+            with lock:
+                changed = arb.on_hand(hand)
+                cmd = arb.command(seq) if changed else None
+            if cmd is not None:
+                fl.on_command(cmd)
+                if warm and cmd.state == "CONTROL" and not cmd.setpoint.is_zero():
+                    sp = clamp(cmd.setpoint)
                     sent.append((capture_time, value_key(sp.forward, sp.right, sp.down, sp.yaw_rate)))
-            arb.on_gesture(gcore.on_hand(hand))
-    if sent:  # the last set-point reaches the tap
-        last_t, last_key = sent[-1]
-        tap.until("the baseline's last set-point", lambda w: value_key(w.forward, w.right, w.down, w.yaw_rate)
-                  == last_key, after=last_t, timeout=2.0)
-    writes = tap.since(sent[0][0] if sent else 0.0)
-    link.close()
-    if drain is not None:
-        tap.close()
-        drain.close()
-    out: list[float] = []
-    i = 0
-    for capture_time, key in sent:  # in order: each frame's first write of its values after its capture
-        while i < len(writes) and (writes[i].t < capture_time or
-                                   value_key(writes[i].forward, writes[i].right, writes[i].down,
-                                             writes[i].yaw_rate) != key):
-            i += 1
-        if i < len(writes):
-            out.append(writes[i].t - capture_time)
-            i += 1
-    return Baseline(out, models_s)
+            gesture = gcore.on_hand(hand)
+            with lock:
+                if arb.on_gesture(gesture):
+                    fl.on_command(arb.command(seq))
+    return sent, models_s
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -525,8 +535,10 @@ def report(res: PipelineResult, base: Baseline | None, fps: float, base_load: fl
         say(f"    {k:28s} {fmt(v)}")
     if isinstance(fl.get("cmd_to_mavlink_ms"), dict):
         c = fl["cmd_to_mavlink_ms"]
+        one = (base.flightlink.get("cmd_to_mavlink_ms") or {}) if base is not None else {}
+        one_s = f"; one process: median {one['median']} ms" if one.get("n") else ""
         say(f"    flightlink's own probe: command -> MAVLink write median {c.get('median', float('nan'))} ms, "
-            f"p99 {c.get('p99', float('nan'))} ms (n={c.get('n', 0)})")
+            f"p99 {c.get('p99', float('nan'))} ms (n={c.get('n', 0)}){one_s}")
     base_models = summary_ms(base.models_s if base is not None else [])
     if hp:
         one = f"; one process: models {base_models['median']} ms" if base_models.get("n") else ""
@@ -598,7 +610,8 @@ def main(argv: list[str] | None = None) -> int:
                         for name in SERVICES[:-1]:
                             rig.procs[name].terminate()
                         say(f"baseline: the same stages in one process, flying the same sim, {ns.seconds:g} s ...")
-                        base = baseline(frames, ns.fps, ns.seconds, ns.min_confidence, tap=rig.tap)
+                        assert rig.tap is not None
+                        base = baseline(frames, ns.fps, ns.seconds, rig.tap, ns.min_confidence)
                         base_load = os.getloadavg()[0]
                     parts.append((res, base))
         except AssertionError as e:

@@ -11,10 +11,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import select
 import socket
+import struct
 import threading
 import time
 from collections.abc import Callable
@@ -238,7 +240,7 @@ def enter_control(op: Operator, watch: Watch, show_five: bool = True, margin_s: 
 
 @dataclass(frozen=True)
 class SetpointWrite:
-    t: float  # wall time the bytes reached the tap
+    t: float  # wall time the bytes reached the tap (the kernel's receive stamp)
     connection: int  # 1 for the first flightlink session, 2 after a reconnection, ...
     forward: float
     right: float
@@ -251,6 +253,32 @@ class SetpointWrite:
 
 def free_port() -> int:
     return find_free_port_base(1)
+
+
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux; Python's socket module does not name it
+_TIMESPEC = struct.Struct("@qq")
+
+
+def stamp_arrivals(sock: socket.socket) -> None:
+    """Have the kernel time-stamp each packet as it reaches `sock` (read with `recv_stamped`)."""
+    with contextlib.suppress(OSError):
+        sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+
+
+def recv_stamped(sock: socket.socket, size: int = 65536) -> tuple[bytes, float]:
+    """Bytes from a socket and the wall time they arrived: the kernel's receive stamp when `stamp_arrivals`
+    is on, else the time of the read.
+
+    A tap's thread that reads the time itself reads it late whenever it waits for the GIL (in the e2e
+    baseline the loop classifying the gesture right after its write held it for ~0.1 ms), so its figures
+    would end at the bench's scheduling, not at the bytes reaching the autopilot's link. Packets that
+    arrive together are read together and carry the last one's stamp."""
+    data, anc, _flags, _addr = sock.recvmsg(size, socket.CMSG_SPACE(_TIMESPEC.size))
+    for level, kind, payload in anc:
+        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(payload) >= _TIMESPEC.size:
+            sec, nsec = _TIMESPEC.unpack_from(payload)
+            return data, sec + nsec * 1e-9
+    return data, time.time()
 
 
 class MavlinkTap:
@@ -295,6 +323,7 @@ class MavlinkTap:
             with self.cond:
                 self.connections += 1
                 n = self.connections
+            stamp_arrivals(client)
             self._relay(client, up, n)
 
     def _relay(self, client: socket.socket, up: socket.socket, n: int) -> None:
@@ -305,13 +334,16 @@ class MavlinkTap:
             while not self._stop.is_set():
                 r, _, _ = select.select(socks, [], [], 0.2)
                 for s in r:
+                    if s is client:
+                        data, now = recv_stamped(client)
+                        if not data:
+                            return
+                        up.sendall(data)
+                        self._parse(parser, data, now, n)
+                        continue
                     data = s.recv(65536)
                     if not data:
                         return
-                    if s is client:
-                        now = time.time()
-                        up.sendall(data)
-                        self._parse(parser, data, now, n)
                     else:
                         client.sendall(data)
         except OSError:
