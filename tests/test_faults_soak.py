@@ -175,3 +175,12 @@ def test_the_tap_times_set_points_by_their_arrival_not_by_when_its_thread_reads_
     # without the kernel's stamp all it can tell is when it read them
     t_sent, t, t_read = late_read(stamped=False)
     assert t >= t_read
+
+
+def test_the_sims_port_is_never_one_of_the_meshs_ports(monkeypatch):
+    """The mesh's ports are checked free before its services bind them; the sim's pick must skip them."""
+    import services.bench.flying as flying
+
+    picks = iter([61273, 61272, 61290])
+    monkeypatch.setattr(flying, "find_free_port_base", lambda span=1: next(picks))
+    assert flying.free_port(avoid=range(61272, 61286)) == 61290

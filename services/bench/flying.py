@@ -251,8 +251,13 @@ class SetpointWrite:
         return self.forward == 0.0 and self.right == 0.0 and self.down == 0.0 and self.yaw_rate == 0.0
 
 
-def free_port() -> int:
-    return find_free_port_base(1)
+def free_port(avoid: range = range(0)) -> int:
+    """A free loopback port outside the ephemeral range and outside `avoid` (a mesh whose services have not
+    bound their ports yet: a round of the e2e bench once failed with a service's port taken by the sim)."""
+    while True:
+        port = find_free_port_base(1)
+        if port not in avoid:
+            return port
 
 
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux; Python's socket module does not name it

@@ -16,7 +16,7 @@ from typing import Any, Protocol
 
 import zenoh
 
-from common.bus import Bus, BusConfig
+from common.bus import MESH_SIZE, Bus, BusConfig
 from common.messages import ServiceStatus, decode
 from common.process import LocalMesh, wait_alive
 from services.bench.flying import MavlinkTap, Operator, Watch, free_port, practised_synth
@@ -58,7 +58,7 @@ class Rig:
     def __init__(self, mesh: MeshLike, *, arbiter_args: tuple[str, ...] = (), flightlink_args: tuple[str, ...] = (),
                  gesture_args: tuple[str, ...] = ()):
         self.mesh = mesh
-        self.sim_port = free_port()
+        self.sim_port = free_port(avoid=range(mesh.cfg.port_base, mesh.cfg.port_base + MESH_SIZE))
         self.tap: MavlinkTap | None = None
         self.arbiter_args = arbiter_args
         self.flightlink_args = flightlink_args
