@@ -617,6 +617,9 @@ def main(argv: list[str] | None = None) -> int:
         except AssertionError as e:
             sys.stderr.write(f"omnirace bench e2e: the pipeline did not fly: {e}\n")
             return 1
+        except RuntimeError as e:  # the baseline's: its copter or arbiter not where the pipeline left them
+            sys.stderr.write(f"omnirace bench e2e: {e}\n")
+            return 1
     bases = [b for _, b in parts if b is not None]
     figures = report(merge_results([r for r, _ in parts]), merge_baselines(bases) if bases else None, ns.fps,
                      base_load, round_ratios=[round_ratio(r, b) for r, b in parts if b is not None])
