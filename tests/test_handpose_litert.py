@@ -197,6 +197,39 @@ def test_litert_image_mode_detects_every_frame(both, hand_model: Path, shared: P
         assert lm.detector_runs == 2
 
 
+def test_the_runtimes_own_stderr_lines_go_to_the_log(both, hand_model: Path) -> None:
+    """LiteRT's C++ side writes an INFO line to fd 2 when a process makes its first interpreter; a service's
+    stderr is its log. A fresh process, since later interpreters print nothing."""
+    import subprocess
+    import sys
+
+    code = ("import logging, sys; logging.basicConfig(stream=sys.stdout, level=logging.DEBUG, format='%(levelname)s %(message)s')\n"
+            "from services.handpose.litert import LiteRTLandmarker\n"
+            f"LiteRTLandmarker({str(hand_model)!r}, video=True, threads=1).close()\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.returncode == 0, out.stderr
+    assert "XNNPACK" not in out.stderr
+    assert "DEBUG LiteRT: INFO: Created TensorFlow Lite XNNPACK delegate" in out.stdout, out.stdout
+
+
+def test_what_the_runtime_writes_to_stderr_that_is_not_info_is_a_warning(capfd: pytest.CaptureFixture[str],
+                                                                           caplog: pytest.LogCaptureFixture) -> None:
+    import logging
+    import os
+
+    from services.handpose.litert import _native_stderr_logged
+
+    log = logging.getLogger("omnirace.handpose.litert")
+    with caplog.at_level(logging.DEBUG, logger=log.name), _native_stderr_logged(log):
+        os.write(2, b"ERROR: something native went wrong\n")
+    assert "something native" not in capfd.readouterr().err
+    assert [(r.levelno, r.getMessage()) for r in caplog.records] == [
+        (logging.WARNING, "LiteRT: ERROR: something native went wrong")]
+    os.write(2, b"after\n")  # fd 2 is back
+    assert capfd.readouterr().err == "after\n"
+
+
 def test_not_a_bundle_is_a_clear_error(both, tmp_path: Path) -> None:
     _, litert_cls = both
     bogus = tmp_path / "hand_landmarker.task"

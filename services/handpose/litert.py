@@ -10,11 +10,15 @@ than `num_hands` are tracked, and each tracked hand's next region comes from its
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
+import sys
+import tempfile
 import time
 import zipfile
+from collections.abc import Iterator
 from pathlib import Path
 from types import TracebackType
 
@@ -46,6 +50,26 @@ def _tensor_index(details: list[dict], shape: tuple[int, ...], nth: int = 0) -> 
     return hits[nth]
 
 
+@contextlib.contextmanager
+def _native_stderr_logged(logger: logging.Logger) -> Iterator[None]:
+    """LiteRT's C++ runtime writes to file descriptor 2 ("INFO: Created TensorFlow Lite XNNPACK delegate for
+    CPU." on every start), past Python's logging and TF_CPP_MIN_LOG_LEVEL: catch what it writes while the block
+    runs and log it, its INFO lines at debug and anything else as a warning, so nothing is lost."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as sink:
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            sink.seek(0)
+            for line in sink.read().decode(errors="replace").splitlines():
+                if line.strip():
+                    (logger.debug if line.startswith("INFO:") else logger.warning)("LiteRT: %s", line.strip())
+
+
 class LiteRTLandmarker:
     """Palm detection + landmark tracking with LiteRT; `detect()` like `Landmarker.detect()`."""
 
@@ -75,10 +99,11 @@ class LiteRTLandmarker:
         self.min_presence = min_presence_confidence
         # a tracked region that overlaps a new detection this much is the same hand
         self.same_hand_iou = max(0.1, min_tracking_confidence)
-        self._det = Interpreter(model_content=detector, num_threads=self.threads)
-        self._lmk = Interpreter(model_content=landmarks, num_threads=self.threads)
-        self._det.allocate_tensors()
-        self._lmk.allocate_tensors()
+        with _native_stderr_logged(log):
+            self._det = Interpreter(model_content=detector, num_threads=self.threads)
+            self._lmk = Interpreter(model_content=landmarks, num_threads=self.threads)
+            self._det.allocate_tensors()
+            self._lmk.allocate_tensors()
         din, lin = self._det.get_input_details()[0], self._lmk.get_input_details()[0]
         if tuple(din["shape"]) != (1, roi.DETECTOR_SIZE, roi.DETECTOR_SIZE, 3) or \
                 tuple(lin["shape"]) != (1, roi.LANDMARK_SIZE, roi.LANDMARK_SIZE, 3):
