@@ -107,6 +107,39 @@ def test_fetch_is_idempotent_when_cached(tmp_path: Path, hand_model: Path, monke
     assert capsys.readouterr().out.strip() == str(tmp_path / "hand_landmarker.task")
 
 
+def test_one_download_caches_every_variant(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("OMNIRACE_MODEL_DIR", str(tmp_path / "models"))
+    downloads = []
+
+    def download(dest: Path) -> Path:
+        downloads.append(dest)
+        return fake_wheel(dest / "mediapipe-0.10.21-x.whl", {
+            "mediapipe/modules/palm_detection/palm_detection_full.tflite": b"D",
+            "mediapipe/modules/hand_landmark/hand_landmark_full.tflite": b"F",
+            "mediapipe/modules/hand_landmark/hand_landmark_lite.tflite": b"L",
+        })
+
+    monkeypatch.setattr(models, "download_wheel", download)
+    monkeypatch.setattr(models, "check_loads", lambda path: None)  # the fake models would not load
+    full = models.fetch(variant="full")
+    lite = models.fetch(variant="lite")
+    assert len(downloads) == 1, "the lite model needed a second download"
+    with zipfile.ZipFile(full) as zf, zipfile.ZipFile(lite) as zl:
+        assert zf.read("hand_landmarks_detector.tflite") == b"F" and zl.read("hand_landmarks_detector.tflite") == b"L"
+
+
+def test_a_variant_that_fails_to_build_alongside_does_not_fail_the_fetch(tmp_path: Path,
+                                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("OMNIRACE_MODEL_DIR", str(tmp_path / "models"))
+    monkeypatch.setattr(models, "download_wheel", lambda dest: fake_wheel(dest / "mediapipe-0.10.21-x.whl", {
+        "mediapipe/modules/palm_detection/palm_detection_full.tflite": b"D",
+        "mediapipe/modules/hand_landmark/hand_landmark_full.tflite": b"F",
+    }))  # no lite model in this wheel
+    monkeypatch.setattr(models, "check_loads", lambda path: None)
+    assert models.fetch(variant="full").is_file()
+    assert not models.cached_model_path("lite").exists()
+
+
 def test_fetch_from_pypi_into_an_empty_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("OMNIRACE_MODEL_DIR", str(tmp_path / "models"))
     try:

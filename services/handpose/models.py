@@ -9,6 +9,7 @@ what the Tasks runtime requires (it memory-maps the members).
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import subprocess
 import sys
@@ -21,6 +22,8 @@ from common.service import StartupError
 WHEEL_REQUIREMENT = "mediapipe==0.10.21"
 BUNDLE_NAME = "hand_landmarker.task"
 DETECTOR_SOURCE = "mediapipe/modules/palm_detection/palm_detection_full.tflite"  # the lite one has no metadata
+log = logging.getLogger("omnirace.handpose.models")
+
 # landmark model variant -> (cached bundle name, path inside the wheel); full is the default and the accurate one,
 # lite about halves the per-frame time on a slow CPU
 VARIANTS = {
@@ -125,7 +128,18 @@ def fetch(force: bool = False, variant: str = "full") -> Path:
     with tempfile.TemporaryDirectory(prefix="omnirace-models-") as tmp:
         wheel = download_wheel(Path(tmp))
         build_bundle(wheel, out, variant)
-    check_loads(out)
+        check_loads(out)
+        # the wheel carries every variant: cache the missing ones now rather than download it again for them
+        for other in VARIANTS:
+            extra = cached_model_path(other)
+            if other == variant or extra.is_file():
+                continue
+            try:
+                build_bundle(wheel, extra, other)
+                check_loads(extra)
+            except FetchError as e:
+                log.warning("the %s model was not cached as well: %s", other, e)
+                extra.unlink(missing_ok=True)
     return out
 
 
@@ -137,7 +151,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     sub = p.add_subparsers(dest="cmd", required=True)
     f = sub.add_parser("fetch", help=f"build {BUNDLE_NAME} from the {WHEEL_REQUIREMENT} wheel on PyPI, cache it, check "
-                                     "that it loads, print its path (no download when cached)")
+                                     "that it loads, print its path (no download when cached; a download "
+                                     "caches the other landmark variant too)")
     f.add_argument("--force", action="store_true", help="rebuild even when a cached bundle loads")
     f.add_argument("--lite", action="store_true", help="use the lite landmark model (faster, a little less accurate); "
                                                        "cached as hand_landmarker_lite.task; handpose loads it with "
