@@ -475,8 +475,9 @@ def _fly(images: list[Any], intr: Any, fps: float, seconds: float, arb: Any, loc
                     sent.append((capture_time, value_key(sp.forward, sp.right, sp.down, sp.yaw_rate)))
             gesture = gcore.on_hand(hand)
             with lock:
-                if arb.on_gesture(gesture):
-                    fl.on_command(arb.command(seq))
+                cmd = arb.command(seq) if arb.on_gesture(gesture) else None
+            if cmd is not None:
+                fl.on_command(cmd)
     return sent, models_s
 
 

@@ -349,8 +349,7 @@ class MavlinkTap:
                     data = s.recv(65536)
                     if not data:
                         return
-                    else:
-                        client.sendall(data)
+                    client.sendall(data)
         except OSError:
             return
         finally:

@@ -53,7 +53,7 @@ def _tensor_index(details: list[dict], shape: tuple[int, ...], nth: int = 0) -> 
 @contextlib.contextmanager
 def _native_stderr_logged(logger: logging.Logger) -> Iterator[None]:
     """LiteRT's C++ runtime writes to file descriptor 2 ("INFO: Created TensorFlow Lite XNNPACK delegate for
-    CPU." on every start), past Python's logging and TF_CPP_MIN_LOG_LEVEL: catch what it writes while the block
+    CPU." when a process builds its first interpreter), past Python's logging and TF_CPP_MIN_LOG_LEVEL: catch what it writes while the block
     runs and log it, its INFO lines at debug and anything else as a warning, so nothing is lost."""
     sys.stderr.flush()
     saved = os.dup(2)
