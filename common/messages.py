@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import enum
 import math
+import secrets
 import time
 from typing import Any, ClassVar, TypeVar
 
@@ -145,6 +146,11 @@ class Header(msgspec.Struct, kw_only=True):
         stamps = dict(self.stamps)
         stamps[stage] = time.time() if now is None else now
         return Header(seq=seq, capture_time=self.capture_time, stamps=stamps)
+
+
+def new_session_id() -> int:
+    """A sender's session id: random, non-zero, drawn once per process start."""
+    return secrets.randbits(62) | 1
 
 
 def new_header(stage: str, seq: int, capture_time: float | None = None) -> Header:
@@ -359,6 +365,14 @@ class Command(Message):
 
     SCHEMA: ClassVar[str] = "Command"
     source: CommandSource
+    # A random id the sending process draws once at start (`new_session_id`); with `header.seq`, which rises
+    # with every publication of that session, it lets a receiver refuse a replayed, repeated or reordered
+    # Command without trusting the sender's clock.
+    session: int = 0
+    # The `Telemetry.control_epoch` the operator last consented to (entered CONTROL, armed, took off). flightlink
+    # flies a non-zero set-point or an arm/take-off only under its current epoch, which it changes at every
+    # interruption (its own start, a link loss, a mode change or disarm it did not make): nothing resumes by itself.
+    control_epoch: int = 0
     action: Action = Action.NONE
     command_id: int = 0
     setpoint: Setpoint = msgspec.field(default_factory=Setpoint)
@@ -392,6 +406,8 @@ class Telemetry(Message):
     status_text: str = ""
     following: str = ""  # the command source flightlink follows now
     outcomes: list[Outcome] = []  # the latest few, newest last
+    control_epoch: int = 0  # changes at every interruption; see `Command.control_epoch`
+    interruption: str = ""  # why the epoch last changed ("link lost", "mode LOITER set by another", ...)
 
 
 class ServiceStatus(Message):

@@ -1,0 +1,92 @@
+"""ArduCopter's safety parameters as OmniRace reads, checks and recommends them.
+
+Shared by flightlink (which reads them at connect, refuses to arm without a GCS failsafe and writes them in
+`omnirace autopilot setup`) and by the simulated copter (which implements them as ArduCopter does) and its
+launchers. Names and defaults are ArduCopter 4.7's (`../shared/data/ardupilot/params.csv`).
+"""
+
+from __future__ import annotations
+
+import enum
+
+
+class GcsFailsafe(enum.IntEnum):
+    """FS_GCS_ENABLE: what ArduCopter does when no heartbeat came from MAV_GCS_SYSID for FS_GCS_TIMEOUT."""
+
+    DISABLED = 0
+    RTL = 1
+    CONTINUE_MISSION = 2  # in AUTO, else RTL
+    SMARTRTL_OR_RTL = 3
+    SMARTRTL_OR_LAND = 4
+    LAND = 5
+    AUTO_DO_LAND_START_OR_RTL = 6
+    BRAKE_OR_LAND = 7
+
+
+class FenceType(enum.IntFlag):
+    """FENCE_TYPE bits."""
+
+    ALT_MAX = 1
+    CIRCLE = 2
+    POLYGON = 4
+    ALT_MIN = 8
+
+
+class FenceAction(enum.IntEnum):
+    """FENCE_ACTION."""
+
+    REPORT_ONLY = 0
+    RTL_OR_LAND = 1
+    ALWAYS_LAND = 2
+    SMARTRTL_OR_RTL_OR_LAND = 3
+    BRAKE_OR_LAND = 4
+    SMARTRTL_OR_LAND = 5
+
+
+# ArduCopter 4.7 SITL defaults of the parameters OmniRace reads or the simulated copter implements.
+ARDUCOPTER_DEFAULTS: dict[str, float] = {
+    "FS_GCS_ENABLE": float(GcsFailsafe.DISABLED),
+    "FS_GCS_TIMEOUT": 5.0,  # s
+    "FS_OPTIONS": 16.0,
+    "MAV_GCS_SYSID": 255.0,
+    "FENCE_ENABLE": 0.0,
+    "FENCE_TYPE": float(FenceType.ALT_MAX | FenceType.CIRCLE | FenceType.POLYGON),
+    "FENCE_ACTION": float(FenceAction.RTL_OR_LAND),
+    "FENCE_ALT_MAX": 100.0,  # m
+    "FENCE_RADIUS": 150.0,  # m
+    "FENCE_MARGIN": 2.0,  # m
+    "AVOID_ENABLE": 3.0,
+    "GUID_TIMEOUT": 3.0,
+    "RC_OVERRIDE_TIME": 3.0,
+    "DISARM_DELAY": 10.0,
+    "LAND_SPEED": 50.0,  # cm/s
+    "RTL_ALT": 1500.0,  # cm
+    "WPNAV_SPEED_UP": 250.0,  # cm/s
+    "PILOT_SPEED_UP": 250.0,  # cm/s
+}
+
+# What `omnirace autopilot setup` writes: land when the ground station (flightlink) is silent for 3 s.
+RECOMMENDED_FAILSAFE: dict[str, float] = {
+    "FS_GCS_ENABLE": float(GcsFailsafe.LAND),
+    "FS_GCS_TIMEOUT": 3.0,
+}
+
+
+def recommended_fence(max_altitude: float, max_radius: float) -> dict[str, float]:
+    """The autopilot's fence as a backstop just outside flightlink's own limits.
+
+    ArduCopter's avoidance stops GUIDED set-points FENCE_MARGIN inside the fence, so the fence is put one margin
+    beyond flightlink's ceiling and radius: the vehicle stops at OmniRace's limit, and a breach (avoidance off,
+    or another source flying) makes the autopilot return or land. `max_radius` 0 means no circle.
+    """
+    margin = ARDUCOPTER_DEFAULTS["FENCE_MARGIN"]
+    kind = FenceType.ALT_MAX | (FenceType.CIRCLE if max_radius > 0 else 0)
+    fence = {
+        "FENCE_ENABLE": 1.0,
+        "FENCE_TYPE": float(kind),
+        "FENCE_ACTION": float(FenceAction.RTL_OR_LAND),
+        "FENCE_ALT_MAX": max_altitude + margin,
+    }
+    if max_radius > 0:
+        fence["FENCE_RADIUS"] = max_radius + margin
+    return fence
