@@ -73,7 +73,8 @@ services:
 
   sim:
     <<: *core
-    command: ["sim", "--mavlink", "tcp:0.0.0.0:5760"]
+    # the recommended GCS failsafe (common.autopilot.RECOMMENDED_FAILSAFE): flightlink does not arm without one
+    command: ["sim", "--mavlink", "tcp:0.0.0.0:5760", "--param", "FS_GCS_ENABLE=5", "--param", "FS_GCS_TIMEOUT=3"]
     environment: *env
     profiles: ["sim"]
 

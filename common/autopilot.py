@@ -61,7 +61,11 @@ ARDUCOPTER_DEFAULTS: dict[str, float] = {
     "DISARM_DELAY": 10.0,
     "LAND_SPEED": 50.0,  # cm/s
     "RTL_ALT": 1500.0,  # cm
+    "RTL_CONE_SLOPE": 3.0,
+    "RTL_LOIT_TIME": 5000.0,  # ms
+    "LAND_ALT_LOW": 1000.0,  # cm
     "WPNAV_SPEED_UP": 250.0,  # cm/s
+    "WPNAV_SPEED_DN": 150.0,  # cm/s
     "PILOT_SPEED_UP": 250.0,  # cm/s
 }
 
@@ -70,6 +74,19 @@ RECOMMENDED_FAILSAFE: dict[str, float] = {
     "FS_GCS_ENABLE": float(GcsFailsafe.LAND),
     "FS_GCS_TIMEOUT": 3.0,
 }
+
+
+# flightlink's envelope (--max-altitude above home, --max-radius from home; 0 = no radius limit), which
+# `omnirace autopilot setup` puts the autopilot's fence just outside of
+DEFAULT_MAX_ALTITUDE = 30.0  # m
+DEFAULT_MAX_RADIUS = 0.0  # m
+
+
+def sim_args(params: dict[str, float] | None = None) -> list[str]:
+    """`omnirace sim` arguments that start the simulated copter configured like `omnirace autopilot setup` leaves
+    a real one (the recommended GCS failsafe), or with `params` instead."""
+    chosen = RECOMMENDED_FAILSAFE if params is None else params
+    return [arg for name, value in chosen.items() for arg in ("--param", f"{name}={value:g}")]
 
 
 def recommended_fence(max_altitude: float, max_radius: float) -> dict[str, float]:

@@ -24,7 +24,7 @@ import zenoh
 
 from common.config import ConfigError, option
 from common.keys import STREAMS, Congestion, Keys, Priority, QoS, Stream, check_vehicle
-from common.messages import Message, MessageError, decode, encode
+from common.messages import Header, Message, decode, encode
 
 log = logging.getLogger("omnirace.bus")
 
@@ -53,6 +53,8 @@ class BusConfig:
     zenoh_config: Path | None = option(None, "a Zenoh json5 configuration file, passed through as it is")
     port_base: int = option(DEFAULT_PORT_BASE, "first loopback port of the embedded peer mesh (one port per service)")
     lease_s: float = option(2.0, "Zenoh transport lease in seconds: a hung process's liveliness goes after this")
+    max_clock_skew: float = option(0.25, "seconds a received message may be dated ahead of this machine's clock "
+                                         "(the senders' clock error); later ones are rejected as lying")
 
     def validate(self) -> None:
         try:
@@ -68,6 +70,8 @@ class BusConfig:
             raise ConfigError(f"--zenoh-config {self.zenoh_config}: no such file")
         if not 0.5 <= self.lease_s <= 60:
             raise ConfigError(f"--lease-s {self.lease_s} must be between 0.5 and 60")
+        if not 0.0 <= self.max_clock_skew <= 60:
+            raise ConfigError(f"--max-clock-skew {self.max_clock_skew} must be between 0 and 60 seconds")
 
     @property
     def keys(self) -> Keys:
@@ -185,7 +189,27 @@ def schema_of(encoding: zenoh.Encoding | None) -> str | None:
     return None
 
 
+def untimely(header: Header, now: float, max_skew: float) -> str:
+    """Why a received header's times cannot be believed ("" when they can): a time of 0, or one in the future.
+
+    A message without a real header would skip every staleness check downstream, and one dated ahead would
+    look fresh for as long as its sender's clock lies; both are refused where they arrive.
+    """
+    latest = now + max_skew
+    t = header.capture_time
+    if t <= 0.0:
+        return "capture_time 0: the message has no real header"
+    if t > latest:
+        return f"capture_time {t - now:.3f} s in the future (more than the {max_skew} s clock skew allowed)"
+    for stage, stamp in header.stamps.items():
+        if stamp <= 0.0 or stamp > latest:
+            return f"stamp {stage[:32]!r} at {stamp!r} is 0 or in the future"
+    return ""
+
+
 # ---------------------------------------------------------------------------------------------------------
+
+MAX_ERROR_CHARS = 1000  # what `last_error` keeps of a reason: a status line, not the payload that caused it
 
 
 class Counters:
@@ -212,7 +236,7 @@ class Counters:
         now = time.monotonic()
         with self._lock:
             self.rejected += 1
-            self.last_error = f"{where}: {reason}"
+            self.last_error = f"{where}: {reason}"[:MAX_ERROR_CHARS]
             new_burst = now - self._burst_last > quiet_s
             previous = self._burst_count
             if new_burst:
@@ -224,10 +248,15 @@ class Counters:
             tail = f" (previous burst: {previous} rejected)" if previous > 1 else ""
             logger.warning("rejected payload on %s: %s; further rejects in this burst are only counted%s", where, reason, tail)
 
+    def note(self, reason: str) -> None:
+        """Make `reason` the last error without counting anything (a state change the status must show)."""
+        with self._lock:
+            self.last_error = reason[:MAX_ERROR_CHARS]
+
     def error(self, logger: logging.Logger, where: str, exc: BaseException) -> None:
         with self._lock:
             self.errors += 1
-            self.last_error = f"{where}: {type(exc).__name__}: {exc}"
+            self.last_error = f"{where}: {type(exc).__name__}: {exc}"[:MAX_ERROR_CHARS]
             first = self.errors == 1 or self.errors % 100 == 0
         if first:
             logger.error("error in %s (%d so far): %s", where, self.errors, exc, exc_info=exc)
@@ -289,6 +318,7 @@ class Bus:
         self.log = logger or log
         self._threads: list[threading.Thread] = []
         self._subs: list[Any] = []
+        self.closing = False  # set by the runtime before it closes the session: workers may end from then on
 
     def publisher(self, stream: Stream) -> Publisher:
         spec = STREAMS[stream]
@@ -308,26 +338,41 @@ class Bus:
         self._start_worker(name or f"sub-{stream.value}", sub.handler, key, spec.payload, handler)
 
     def _start_worker(self, name: str, channel: Any, key: str, msg_type: type[Message], handler: Callable) -> None:
+        counters, logger, skew = self.counters, self.log, self.cfg.max_clock_skew
+
         def loop() -> None:
             while True:
                 try:
                     sample = channel.recv()
                 except zenoh.ZError:
                     return  # the session closed: the service is stopping
-                self.counters.add(received=1)
+                except Exception as e:  # not a closed channel: count it and keep the stream
+                    counters.error(logger, f"receive on {key}", e)
+                    continue
+                counters.add(received=1)
                 try:
                     msg = decode(sample.payload.to_bytes(), msg_type)
-                except MessageError as e:
-                    self.counters.reject(self.log, key, str(e))
+                    why = untimely(msg.header, time.time(), skew)
+                except Exception as e:  # decode raises MessageError only; anything else is still the payload's
+                    counters.reject(logger, key, str(e) or type(e).__name__)
+                    continue
+                if why:
+                    counters.reject(logger, key, why)
                     continue
                 try:
                     handler(msg)
                 except Exception as e:  # a handler bug must not kill the stream
-                    self.counters.error(self.log, f"handler of {key}", e)
+                    counters.error(logger, f"handler of {key}", e)
 
         t = threading.Thread(target=loop, name=name, daemon=True)
         t.start()
         self._threads.append(t)
+
+    def dead_workers(self) -> list[str]:
+        """The names of subscription workers that ended although the bus is not closing."""
+        if self.closing:
+            return []
+        return [t.name for t in self._threads if not t.is_alive()]
 
     def join(self, timeout: float) -> None:
         deadline = time.monotonic() + timeout

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from common.autopilot import sim_args
 from common.bus import BusConfig, schema_of, tool_session
 from common.config import ConfigError, add_arguments, from_namespace
 from common.keys import Keys, key_table, payload_for_key
@@ -43,6 +44,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "flightlink": ("services.flightlink.main:main", "run the MAVLink bridge to ArduPilot (command -> MAVLink -> telemetry)"),
     "sim": ("services.sim.main:main", "run the simulated ArduCopter (MAVLink on tcp:127.0.0.1:5760)"),
     "command": ("services.flightlink.console:main", "send an operator command (arm, takeoff, land, ...) and wait for its outcome"),
+    "autopilot": ("services.flightlink.autopilot:main", "the autopilot's own failsafe and fence: show, or setup before flying"),
     "models": ("services.handpose.models:main", "fetch or locate the MediaPipe hand model (models fetch)"),
     "hand": ("services.handpose.tools:main", "detect hands in photos (hand detect IMAGE...)"),
     "pilot": ("services.pilot.main:main", "run the virtual pilot: a simulated operator's hand flying the race"),
@@ -315,6 +317,7 @@ def cmd_run(argv: list[str]) -> int:
     extra: dict[str, list[str]] = {name: [] for name in SERVICES}
     if ns.link:
         extra["flightlink"] += ["--link", ns.link]
+    extra["sim"] += sim_args()  # the simulated copter as `omnirace autopilot setup` leaves a real one
     if ns.source:
         extra["capture"] += ["--source", ns.source]
     launcher = Launcher(width=max(map(len, SERVICES)))
@@ -361,7 +364,7 @@ def _usage() -> str:
            "bench": "benchmarks that print figures: " + ", ".join(BENCHES)}
     for word, text in own.items():
         lines.append(f"  {word:<11} {text}")
-    for word in ("demo", "pilot", "race", "command", "record", "replay", "router", "models", "hand"):
+    for word in ("demo", "pilot", "race", "command", "autopilot", "record", "replay", "router", "models", "hand"):
         lines.append(f"  {word:<11} {COMMANDS[word][1]}")
     return "\n".join(lines) + "\n"
 

@@ -11,7 +11,7 @@ import enum
 import math
 import secrets
 import time
-from typing import Any, ClassVar, TypeVar
+from typing import Annotated, Any, ClassVar, TypeVar
 
 import msgspec
 import numpy as np
@@ -19,6 +19,26 @@ import numpy as np
 SCHEMA_VERSION = 1
 NUM_LANDMARKS = 21
 MAX_TIME = 1e11  # seconds since the epoch (year 5138): anything later is a corrupt clock, not a time
+MAX_STAMPS = 32
+MAX_IMAGE_SIDE = 8192  # pixels: more than any camera of the deployment, far less than a decoder bomb claims
+MAX_PAYLOAD_BYTES = 1 << 20  # every message but a Frame: a Hand with its arrays is under 2 kB
+MAX_SPEED_COEFFICIENT = 10  # the arbiter's speed coefficient (1..5), with room, never a speed in m/s
+
+# Bounds that the decoder checks and the generated JSON Schema states. msgspec compares with `>=`/`<=`, which
+# NaN fails and which bounds infinity, so a bounded float is a finite one.
+Name = Annotated[str, msgspec.Meta(max_length=256)]  # service, stage, mode, state, note, reason
+Text = Annotated[str, msgspec.Meta(max_length=4096)]  # status texts, errors
+Id = Annotated[int, msgspec.Meta(ge=0)]
+Time = Annotated[float, msgspec.Meta(ge=0.0, lt=MAX_TIME)]  # wall-clock seconds since the epoch
+Seconds = Annotated[float, msgspec.Meta(ge=-1.0, lt=MAX_TIME)]  # a duration; -1 = unknown
+Metres = Annotated[float, msgspec.Meta(ge=-1e7, le=1e7)]  # beyond any flight, not a corrupt number
+MetresPerSecond = Annotated[float, msgspec.Meta(ge=-1e4, le=1e4)]
+Radians = Annotated[float, msgspec.Meta(ge=-100.0, le=100.0)]  # angles and rates, wrapped or not
+Unit = Annotated[float, msgspec.Meta(ge=-1.5, le=1.5)]  # a quaternion component, with rounding room
+Probability = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
+Pixels = Annotated[float, msgspec.Meta(ge=-1e6, le=1e6)]
+ImageSide = Annotated[int, msgspec.Meta(ge=0, le=MAX_IMAGE_SIDE)]
+Vector3 = Annotated[list[Metres], msgspec.Meta(min_length=3, max_length=3)]
 
 
 class MessageError(ValueError):
@@ -130,15 +150,15 @@ class Header(msgspec.Struct, kw_only=True):
     """
 
     version: int = SCHEMA_VERSION
-    seq: int = 0
-    capture_time: float = 0.0
-    stamps: dict[str, float] = {}
+    seq: Id = 0
+    capture_time: Time = 0.0
+    stamps: Annotated[dict[Name, Time], msgspec.Meta(max_length=MAX_STAMPS)] = {}
 
     def __post_init__(self) -> None:
         times = (self.capture_time, *self.stamps.values())
         if not all(math.isfinite(t) and 0.0 <= t < MAX_TIME for t in times):
             raise ValueError("header times must be finite seconds since the epoch")
-        if len(self.stamps) > 32 or self.seq < 0:
+        if len(self.stamps) > MAX_STAMPS or self.seq < 0:
             raise ValueError("bad header: negative seq or too many stage stamps")
 
     def stamped(self, stage: str, seq: int, now: float | None = None) -> Header:
@@ -169,8 +189,8 @@ class Array(msgspec.Struct, kw_only=True):
     # decoded: a view on the payload (msgspec fills a memoryview without copying, a megabyte saved per 848x480
     # frame); built with `Array.of`: bytes. Both encode alike.
     data: memoryview
-    shape: list[int]
-    dtype: str
+    shape: Annotated[list[Annotated[int, msgspec.Meta(ge=0)]], msgspec.Meta(max_length=4)]
+    dtype: Annotated[str, msgspec.Meta(max_length=8)]
 
     def __post_init__(self) -> None:
         if self.dtype not in _DTYPES:
@@ -203,12 +223,12 @@ def _check_shape(name: str, arr: Array | None, shape: tuple[int, ...], dtype: st
 class Intrinsics(msgspec.Struct, kw_only=True):
     """Pinhole intrinsics of the colour image, in pixels."""
 
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
+    width: ImageSide
+    height: ImageSide
+    fx: Pixels
+    fy: Pixels
+    cx: Pixels
+    cy: Pixels
 
     def __post_init__(self) -> None:
         vals = (self.fx, self.fy, self.cx, self.cy)
@@ -229,12 +249,13 @@ class PalmPose(msgspec.Struct, kw_only=True):
     """
 
     valid: bool
-    reason: str = ""
-    quaternion: list[float] = msgspec.field(default_factory=lambda: [1.0, 0.0, 0.0, 0.0])  # w, x, y, z
-    roll: float = 0.0
-    pitch: float = 0.0
-    yaw: float = 0.0
-    position: list[float] = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.0])  # M, metres
+    reason: Name = ""
+    quaternion: Annotated[list[Unit], msgspec.Meta(min_length=4, max_length=4)] = msgspec.field(
+        default_factory=lambda: [1.0, 0.0, 0.0, 0.0])  # w, x, y, z
+    roll: Radians = 0.0
+    pitch: Radians = 0.0
+    yaw: Radians = 0.0
+    position: Vector3 = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.0])  # M, metres
 
     def __post_init__(self) -> None:
         if len(self.quaternion) != 4 or len(self.position) != 3:
@@ -246,10 +267,10 @@ class PalmPose(msgspec.Struct, kw_only=True):
 class Setpoint(msgspec.Struct, kw_only=True):
     """Continuous demand in the body frame: metres per second and radians per second (FRD: +down)."""
 
-    forward: float = 0.0
-    right: float = 0.0
-    down: float = 0.0
-    yaw_rate: float = 0.0
+    forward: MetresPerSecond = 0.0
+    right: MetresPerSecond = 0.0
+    down: MetresPerSecond = 0.0
+    yaw_rate: Radians = 0.0
 
     def __post_init__(self) -> None:
         if not all(map(math.isfinite, (self.forward, self.right, self.down, self.yaw_rate))):
@@ -262,12 +283,12 @@ class Setpoint(msgspec.Struct, kw_only=True):
 class Outcome(msgspec.Struct, kw_only=True):
     """What became of a discrete action, as flightlink saw the autopilot answer it."""
 
-    command_id: int
+    command_id: Id
     source: CommandSource
     action: Action
     ok: bool
-    message: str
-    time: float
+    message: Text
+    time: Time
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -277,20 +298,22 @@ class Outcome(msgspec.Struct, kw_only=True):
 class Message(msgspec.Struct, kw_only=True):
     header: Header = msgspec.field(default_factory=Header)
     SCHEMA: ClassVar[str]
+    MAX_BYTES: ClassVar[int] = MAX_PAYLOAD_BYTES  # a longer payload is refused before it is parsed
 
 
 class Frame(Message):
     """One camera frame: colour (raw BGR or JPEG), optional aligned depth, intrinsics."""
 
     SCHEMA: ClassVar[str] = "Frame"
-    source: str
-    width: int
-    height: int
+    MAX_BYTES: ClassVar[int] = 2 * MAX_ARRAY_BYTES + MAX_PAYLOAD_BYTES  # colour and depth
+    source: Annotated[str, msgspec.Meta(max_length=1024)]  # a device, or a file's path
+    width: ImageSide
+    height: ImageSide
     color_format: ColorFormat
     color: Array | None = None  # uint8 HxWx3 BGR, when color_format is bgr8
     jpeg: memoryview | None = None  # when color_format is jpeg (a view on the payload when decoded, like Array)
     depth: Array | None = None  # uint16 HxW, depth units; 0 = unknown
-    depth_scale: float = 0.001  # metres per depth unit
+    depth_scale: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.001  # metres per depth unit
     intrinsics: Intrinsics | None = None
 
     def __post_init__(self) -> None:
@@ -313,9 +336,9 @@ class Hand(Message):
     SCHEMA: ClassVar[str] = "Hand"
     detected: bool
     handedness: Handedness = Handedness.UNKNOWN
-    score: float = 0.0
-    image_width: int = 0
-    image_height: int = 0
+    score: Probability = 0.0
+    image_width: ImageSide = 0
+    image_height: ImageSide = 0
     landmarks_px: Array | None = None  # float32 21x2: u, v in pixels
     landmarks_m: Array | None = None  # float32 21x3: camera frame, metres
     valid: Array | None = None  # bool 21: metric coordinates known for this landmark
@@ -343,8 +366,8 @@ class Gesture(Message):
 
     SCHEMA: ClassVar[str] = "Gesture"
     label: GestureLabel
-    confidence: float
-    probabilities: dict[GestureLabel, float] = {}
+    confidence: Probability
+    probabilities: dict[GestureLabel, Probability] = {}
     hand_detected: bool = True
     handedness: Handedness = Handedness.UNKNOWN
 
@@ -368,19 +391,19 @@ class Command(Message):
     # A random id the sending process draws once at start (`new_session_id`); with `header.seq`, which rises
     # with every publication of that session, it lets a receiver refuse a replayed, repeated or reordered
     # Command without trusting the sender's clock.
-    session: int = 0
+    session: Id = 0
     # The `Telemetry.control_epoch` the operator last consented to (entered CONTROL, armed, took off). flightlink
     # flies a non-zero set-point or an arm/take-off only under its current epoch, which it changes at every
     # interruption (its own start, a link loss, a mode change or disarm it did not make): nothing resumes by itself.
-    control_epoch: int = 0
+    control_epoch: Id = 0
     action: Action = Action.NONE
-    command_id: int = 0
+    command_id: Id = 0
     setpoint: Setpoint = msgspec.field(default_factory=Setpoint)
-    height: float = 0.0  # take-off height, metres
-    mode: str = ""  # set_mode: an ArduCopter mode name
-    speed: int = 1
-    state: str = ""
-    note: str = ""
+    height: Annotated[float, msgspec.Meta(ge=0.0, le=1e4)] = 0.0  # take-off height, metres
+    mode: Name = ""  # set_mode: an ArduCopter mode name
+    speed: Annotated[int, msgspec.Meta(ge=1, le=MAX_SPEED_COEFFICIENT)] = 1
+    state: Name = ""
+    note: Name = ""
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.height) or self.height < 0:
@@ -393,38 +416,40 @@ class Telemetry(Message):
     SCHEMA: ClassVar[str] = "Telemetry"
     link: LinkState
     armed: bool = False
-    mode: str = ""
-    mode_number: int = -1
+    mode: Name = ""
+    mode_number: Annotated[int, msgspec.Meta(ge=-1)] = -1
     airborne: bool = False
     has_position: bool = False
-    position_ned: list[float] = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.0])
-    velocity_ned: list[float] = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.0])
-    attitude: list[float] = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.0])  # roll, pitch, yaw in radians
-    battery_voltage: float = 0.0
-    battery_remaining: int = -1  # percent, -1 unknown
-    heartbeat_age: float = -1.0  # seconds since the last heartbeat, -1 never
-    status_text: str = ""
-    following: str = ""  # the command source flightlink follows now
-    outcomes: list[Outcome] = []  # the latest few, newest last
-    control_epoch: int = 0  # changes at every interruption; see `Command.control_epoch`
-    interruption: str = ""  # why the epoch last changed ("link lost", "mode LOITER set by another", ...)
+    position_ned: Vector3 = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.0])
+    velocity_ned: Annotated[list[MetresPerSecond], msgspec.Meta(min_length=3, max_length=3)] = msgspec.field(
+        default_factory=lambda: [0.0, 0.0, 0.0])
+    attitude: Annotated[list[Radians], msgspec.Meta(min_length=3, max_length=3)] = msgspec.field(
+        default_factory=lambda: [0.0, 0.0, 0.0])  # roll, pitch, yaw in radians
+    battery_voltage: Annotated[float, msgspec.Meta(ge=0.0, le=1e3)] = 0.0
+    battery_remaining: Annotated[int, msgspec.Meta(ge=-1, le=127)] = -1  # percent, -1 unknown (MAVLink's int8)
+    heartbeat_age: Seconds = -1.0  # seconds since the last heartbeat, -1 never
+    status_text: Text = ""
+    following: Name = ""  # the command source flightlink follows now
+    outcomes: Annotated[list[Outcome], msgspec.Meta(max_length=32)] = []  # the latest few, newest last
+    control_epoch: Id = 0  # changes at every interruption; see `Command.control_epoch`
+    interruption: Name = ""  # why the epoch last changed ("link lost", "mode LOITER set by another", ...)
 
 
 class ServiceStatus(Message):
     """A service's answer on its status queryable."""
 
     SCHEMA: ClassVar[str] = "ServiceStatus"
-    service: str
-    vehicle: str
+    service: Name
+    vehicle: Name
     state: ServiceState
-    pid: int
-    uptime: float
-    received: int = 0
-    published: int = 0
-    rejected: int = 0
-    errors: int = 0  # exceptions in the service's own handlers and loops (bugs, not bad input)
-    last_error: str = ""
-    details: dict[str, Any] = {}
+    pid: Id
+    uptime: Annotated[float, msgspec.Meta(ge=0.0, lt=MAX_TIME)]
+    received: Id = 0
+    published: Id = 0
+    rejected: Id = 0
+    errors: Id = 0  # exceptions in the service's own handlers and loops (bugs, not bad input)
+    last_error: Text = ""
+    details: Annotated[dict[Name, Any], msgspec.Meta(max_length=256)] = {}
 
 
 MESSAGE_TYPES: tuple[type[Message], ...] = (Frame, Hand, Gesture, Command, Telemetry, ServiceStatus)
@@ -454,18 +479,25 @@ def encode(msg: Message) -> bytes:
 
 
 def decode(data: bytes | bytearray | memoryview, cls: type[M]) -> M:
-    """Decode and validate one payload, or raise `MessageError` saying why."""
+    """Decode and validate one payload, or raise `MessageError` saying why (and nothing else, whatever the bytes)."""
+    if len(data) > cls.MAX_BYTES:
+        raise MessageError(f"{cls.SCHEMA} payload of {len(data)} bytes exceeds {cls.MAX_BYTES}")
     try:
         peek = _peek.decode(data)
-    except (msgspec.DecodeError, msgspec.ValidationError) as e:
-        raise MessageError(f"not a {cls.SCHEMA} msgpack map: {e}") from None
-    version = peek.header.version if peek.header is not None else None
-    if version != SCHEMA_VERSION:
-        raise SchemaVersionError(f"{cls.SCHEMA} payload has schema version {version!r}, this build reads {SCHEMA_VERSION}")
-    try:
+        version = peek.header.version if peek.header is not None else None
+        if version != SCHEMA_VERSION:
+            raise SchemaVersionError(f"{cls.SCHEMA} payload has schema version {version!r}, "
+                                     f"this build reads {SCHEMA_VERSION}")
         return _decoders[cls].decode(data)
+    except MessageError:
+        raise
     except (msgspec.DecodeError, msgspec.ValidationError) as e:
         raise MessageError(f"invalid {cls.SCHEMA}: {e}") from None
+    except RecursionError:
+        # msgspec descends one level of Python recursion per nesting level, even to skip an unknown field
+        raise MessageError(f"{cls.SCHEMA} payload nested deeper than the decoder's limit") from None
+    except Exception as e:  # anything else a hostile payload provokes is still a refusal, never a crash
+        raise MessageError(f"undecodable {cls.SCHEMA}: {type(e).__name__}: {e}") from None
 
 
 def to_builtins(msg: Message, max_array: int = 256) -> Any:

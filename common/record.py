@@ -4,7 +4,9 @@ Each key becomes an MCAP channel (topic = the key, message encoding `msgpack`, s
 from the struct, so Foxglove and the `mcap` CLI can list and inspect it). The payload bytes are kept exactly as
 they crossed the bus, malformed ones included; log time is the receive time, publish time the message's own
 capture time when it has one. Replay publishes the same bytes on the same keys (optionally of another vehicle)
-with each key's QoS, at the recorded rate or scaled by --speed.
+with each key's QoS, at the recorded rate or scaled by --speed; never the recorded commands unless asked
+(`--include-commands`), and then as a new sender's: fresh headers, a new session, new command ids, so that a
+live flightlink takes them for what they are, not for the operator's consent it once had.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import argparse
 import json
 import logging
 import queue
+import secrets
 import sys
 import threading
 import time
@@ -21,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import zenoh
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
@@ -28,10 +32,23 @@ from mcap.writer import CompressionType, Writer
 from common.bus import BusConfig, declare_raw_publisher, schema_of, tool_session
 from common.config import ConfigError, add_arguments, from_namespace
 from common.keys import STREAMS, Stream, payload_for_key
-from common.messages import BY_SCHEMA, Header, Message, MessageError, decode, encode, json_schema
+from common.messages import (
+    BY_SCHEMA,
+    Command,
+    Header,
+    Message,
+    MessageError,
+    decode,
+    encode,
+    json_schema,
+    new_header,
+    new_session_id,
+)
 
 log = logging.getLogger("omnirace.record")
 MESSAGE_ENCODING = "msgpack"
+REPLAY_STAGE = "replay"
+MAX_MCAP_NS = 2**63 - 1  # MCAP times are unsigned 64-bit nanoseconds; keep clear of the top bit
 
 
 @dataclass(frozen=True)
@@ -53,6 +70,7 @@ class Recorder:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self.count = 0
+        self.undecodable = 0  # kept all the same, counted for the summary line
 
     def _channel(self, key: str, schema: str | None) -> int:
         if key in self._channels:
@@ -72,9 +90,11 @@ class Recorder:
         msg_type = BY_SCHEMA.get(rec.schema or "") or payload_for_key(rec.key)
         if msg_type is not None:
             try:
-                publish_ns = int(decode(rec.payload, msg_type).header.capture_time * 1e9) or rec.log_time_ns
+                capture_ns = int(decode(rec.payload, msg_type).header.capture_time * 1e9)
+                if 0 < capture_ns <= MAX_MCAP_NS:
+                    publish_ns = capture_ns
             except MessageError:
-                pass  # kept as it came: a recording is evidence, bad payloads included
+                self.undecodable += 1  # kept as it came: a recording is evidence, bad payloads included
         self._w.add_message(self._channel(rec.key, rec.schema), log_time=rec.log_time_ns, data=rec.payload,
                             publish_time=publish_ns, sequence=self.count)
         self.count += 1
@@ -132,6 +152,16 @@ def cmd_record(argv: list[str]) -> int:
     rec = Recorder(ns.out)
     deadline = time.monotonic() + ns.duration if ns.duration > 0 else None
     stop = threading.Event()
+    failed = 0
+
+    def write(r: Recorded) -> None:
+        nonlocal failed
+        try:
+            rec.write(r)
+        except Exception as e:  # one sample the file cannot take must not end the recording
+            failed += 1
+            if failed == 1 or failed % 100 == 0:
+                log.warning("could not record a sample of %s (%d so far): %s", r.key, failed, e)
     try:
         with tool_session(cfg, wait=0.5) as session:
             session.declare_subscriber(key, on_sample)
@@ -142,16 +172,19 @@ def cmd_record(argv: list[str]) -> int:
                 if ns.count and rec.count >= ns.count:
                     break
                 try:
-                    rec.write(q.get(timeout=0.1))
+                    r = q.get(timeout=0.1)
                 except queue.Empty:
                     continue
+                write(r)
     except KeyboardInterrupt:
         pass
     finally:
         while not q.empty() and not (ns.count and rec.count >= ns.count):
-            rec.write(q.get_nowait())
+            write(q.get_nowait())
         rec.close()
-    sys.stderr.write(f"recorded {rec.count} messages to {ns.out}\n")
+    bad = f" ({rec.undecodable} of them not valid messages)" if rec.undecodable else ""
+    lost = f"; {failed} could not be written" if failed else ""
+    sys.stderr.write(f"recorded {rec.count} messages to {ns.out}{bad}{lost}\n")
     return 0
 
 
@@ -165,6 +198,10 @@ def cmd_replay(argv: list[str]) -> int:
                         "use this to feed a live pipeline)")
     p.add_argument("--only", nargs="+", metavar="STREAM", choices=[s.value for s in Stream],
                    help="replay only these streams (e.g. --only hand: feed a live pipeline the recorded operator)")
+    p.add_argument("--include-commands", action="store_true",
+                   help="also publish the recorded commands, as a new sender (fresh headers, a new session, new "
+                        "command ids); a live flightlink still refuses their arm, take-off and flight, which "
+                        "carry the recorded control epoch")
     ns = p.parse_args(argv)
     try:
         cfg = from_namespace(BusConfig, ns)
@@ -174,11 +211,17 @@ def cmd_replay(argv: list[str]) -> int:
         p.exit(2, f"omnirace replay: {ns.file}: no such file\n")
     pubs: dict[str, Any] = {}
     n = 0
+    skipped = 0
+    commands = CommandRewriter()
     try:
         with tool_session(cfg) as session:
             t0_rec = t0_wall = None
             for rec in read(ns.file):
                 if ns.only and rec.key.rsplit("/", 1)[-1] not in ns.only:
+                    continue
+                is_command = _payload_type(rec) is Command
+                if is_command and not ns.include_commands:
+                    skipped += 1
                     continue
                 key = rec.key if ns.keep_vehicle else cfg.keys.retarget(rec.key)
                 if key not in pubs:
@@ -191,19 +234,60 @@ def cmd_replay(argv: list[str]) -> int:
                     if delay > 0:
                         time.sleep(delay)
                 payload = rec.payload
-                if ns.retime:
+                if is_command:
+                    payload = commands.rewrite(payload)
+                elif ns.retime:
                     payload = _retimed(rec, time.time() - rec.log_time_ns / 1e9)
                 pubs[key].put(payload)
                 n += 1
     except KeyboardInterrupt:
         pass
+    if skipped:
+        sys.stderr.write(f"skipped {skipped} recorded commands (--include-commands publishes them as a new sender)\n")
     sys.stderr.write(f"replayed {n} messages from {ns.file}\n")
     return 0
 
 
+def _payload_type(rec: Recorded) -> type[Message] | None:
+    return BY_SCHEMA.get(rec.schema or "") or payload_for_key(rec.key)
+
+
+class CommandRewriter:
+    """Recorded commands re-issued by this replay: its own session, a rising seq, fresh times, new command ids.
+
+    A receiver that remembers the recorded sender's session, seq or command ids, or that checks the time, sees a
+    new sender and new actions, never the recorded ones repeated; the recorded control epoch stays, so the
+    vehicle's consent is not forged either. A payload that does not decode goes out as it was (receivers refuse it).
+    """
+
+    def __init__(self, session: int | None = None, first_id: int | None = None):
+        self.session = new_session_id() if session is None else session
+        self.seq = 0
+        self._ids: dict[tuple[str, int, int], int] = {}
+        # drawn, not 1: a receiver that keys the ids it has executed by source alone must not take a replayed
+        # action for one it already did
+        self._next_id = secrets.randbelow(2**31) + 1 if first_id is None else first_id
+
+    def rewrite(self, payload: bytes) -> bytes:
+        try:
+            cmd = decode(payload, Command)
+        except MessageError:
+            return payload
+        command_id = 0
+        if cmd.command_id:
+            recorded = (cmd.source.value, cmd.session, cmd.command_id)
+            command_id = self._ids.get(recorded, 0)
+            if not command_id:
+                command_id = self._ids[recorded] = self._next_id
+                self._next_id += 1
+        self.seq += 1
+        return encode(msgspec.structs.replace(cmd, header=new_header(REPLAY_STAGE, self.seq), session=self.session,
+                                              command_id=command_id))
+
+
 def _retimed(rec: Recorded, shift_s: float) -> bytes:
     """The payload with its header times moved by `shift_s`; a payload that does not decode stays as it was."""
-    msg_type = BY_SCHEMA.get(rec.schema or "") or payload_for_key(rec.key)
+    msg_type = _payload_type(rec)
     if msg_type is None:
         return rec.payload
     try:

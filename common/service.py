@@ -24,6 +24,7 @@ from common.keys import Stream
 from common.messages import ServiceState, ServiceStatus, encode, new_header
 
 LOG_FORMAT = "%(asctime)s %(levelname)-7s %(name)s: %(message)s"
+WATCHDOG_PERIOD_S = 0.5
 
 
 class StartupError(RuntimeError):
@@ -123,6 +124,22 @@ class ServiceContext:
 
         return self.thread(loop, name)
 
+    def check_workers(self) -> None:
+        """Degrade the service, saying why, if a subscription worker has ended while the service runs.
+
+        The workers are built not to end; one that does anyway means an input nobody hears any more, which the
+        status must show instead of `running`.
+        """
+        dead = self.bus.dead_workers()
+        if not dead or self.state is not ServiceState.RUNNING:
+            return
+        self.state = ServiceState.DEGRADED
+        reason = f"subscription worker stopped: {', '.join(dead)}"
+        self.details["dead_workers"] = dead
+        self.details["degraded"] = reason
+        self.counters.note(reason)
+        self.log.error("%s; the service no longer hears that input", reason)
+
     # --- status
     def status(self, started: float) -> ServiceStatus:
         details = dict(self.details)
@@ -194,9 +211,11 @@ def run_service(name: str, cfg: Any, bus_cfg: BusConfig, setup: Callable[[Servic
                 return 1
             token = session.liveliness().declare_token(bus.keys.alive(name))
             ctx.state = ServiceState.RUNNING
+            ctx.every(WATCHDOG_PERIOD_S, ctx.check_workers, "watchdog")
             log.info("running on %s", bus.keys.prefix)
             stop.wait()
             ctx.state = ServiceState.STOPPING
+            bus.closing = True
             log.info("stopping")
             token.undeclare()
             queryable.undeclare()

@@ -49,7 +49,8 @@ services:
   sim:
     <<: *acl-client
     environment: { OMNIRACE_ZENOH_CONFIG: /etc/omnirace/zenoh/sim.json5 }
-    command: !override ["sim", "--mavlink", "tcp:172.31.57.10:5760"]
+    command: !override ["sim", "--mavlink", "tcp:172.31.57.10:5760", "--param", "FS_GCS_ENABLE=5", "--param",
+                        "FS_GCS_TIMEOUT=3"]
     networks:
       default: {}
       mavlink: { ipv4_address: 172.31.57.10 }

@@ -3,10 +3,12 @@
 `fuzz_payloads(valid, n, seed)` turns one valid message into `n` hostile payloads, cycling through every
 `Mutation` so that each kind appears: random bytes, bit flips, truncation, wrong schema versions, NaN/inf in a
 float field (including the raw bytes of float arrays), wrong array shapes and dtypes, huge arrays, wrong types,
-missing fields, extra fields. Mutations work on the plain msgpack map, so they reach the decoder exactly as
-bytes from a foreign or broken publisher would. Each payload says whether this build's decoder accepts it
-(`accepted`): a mutation can by chance leave a valid message, and a NaN in an unchecked field is valid by
-design; those reach the service's handler, which is where robustness matters most.
+missing fields, extra fields, deep nesting, huge strings, header times in the future or at 0. Mutations work on
+the plain msgpack map, so they reach the decoder exactly as bytes from a foreign or broken publisher would. Each
+payload says whether a subscriber of this build accepts it (`accepted`: it decodes and its times pass the bus's
+check): a mutation can by chance leave a valid message; those reach the service's handler, which is where
+robustness matters most. Future times are relative to the valid message's own capture time, so that the same
+seed gives the same bytes.
 """
 
 from __future__ import annotations
@@ -15,14 +17,20 @@ import enum
 import math
 import random
 import struct
+import time
 from dataclasses import dataclass
 from typing import Any
 
 import msgspec
 
+from common.bus import BusConfig, untimely
 from common.messages import Message, MessageError, decode, encode
 
 HUGE_BYTES = 3 * 1024 * 1024  # "a few MB": more than a camera frame of the deployment
+DEPTHS = (200, 1000, 5000, 100_000)  # nesting levels; msgspec recurses once per level
+STRING_LENGTHS = (257, 5000, 100_000, 5 * 1024 * 1024)
+FUTURE_S = (3600.0, 86400.0, 1e6, 1e9)  # still ahead when a long fuzz run finally sends them
+_SKEW = BusConfig().max_clock_skew
 NON_FINITE = (math.nan, math.inf, -math.inf)
 _FLOAT_DTYPES = {"<f4": "<f", "<f8": "<d"}
 _OTHER_DTYPES = ("<f4", "<f8", "<u2", "|u1", "|b1", ">f4", "<i8", "object", "")
@@ -40,6 +48,10 @@ class Mutation(enum.StrEnum):
     WRONG_TYPE = "wrong_type"
     MISSING_FIELD = "missing_field"
     EXTRA_FIELD = "extra_field"
+    DEEP = "deep"
+    HUGE_STRING = "huge_string"
+    FUTURE_TIME = "future_time"
+    ZERO_TIME = "zero_time"
 
 
 @dataclass(frozen=True)
@@ -116,13 +128,63 @@ class Fuzzer:
         if kind is Mutation.TRUNCATED:
             return base[: rng.randrange(len(base))], "whole payload"
         plain = msgspec.msgpack.decode(base)
+        if kind is Mutation.DEEP:
+            return self._deep(plain)
         what = self._mutate_plain(kind, plain)
         return msgspec.msgpack.encode(plain), what
+
+    def _deep(self, plain: dict[str, Any]) -> tuple[bytes, str]:
+        """A field nested `depth` levels deep: built as bytes, since msgspec itself cannot encode that deep."""
+        rng = self.rng
+        depth = rng.choice(DEPTHS)
+        inner = rng.choice([b"\x91", b"\x81\xa1k"])  # a one-element array or a one-entry map per level
+        nested = inner * depth + b"\xc0"
+        where = rng.choice(["root", "header"])
+        name = rng.choice(["zzz", "extra"])
+        if where == "header" and isinstance(plain.get("header"), dict):
+            header = _with_entry(msgspec.msgpack.encode(plain.pop("header")), msgspec.msgpack.encode(name) + nested)
+            return (_with_entry(msgspec.msgpack.encode(plain), msgspec.msgpack.encode("header") + header),
+                    f"header.{name}: {depth} deep")
+        return _with_entry(msgspec.msgpack.encode(plain), msgspec.msgpack.encode(name) + nested), f"{name}: {depth} deep"
 
     def _mutate_plain(self, kind: Mutation, plain: dict[str, Any]) -> str:
         rng = self.rng
         leaves = _leaves(plain)
         arrays = [(p, v) for p, v in leaves if _is_array(v)]
+        if kind is Mutation.HUGE_STRING:
+            strings = [p for p, v in leaves if isinstance(v, str)]
+            value = "x" * rng.choice(STRING_LENGTHS)
+            if strings and rng.random() < 0.7:
+                p = rng.choice(strings)
+                _set(plain, p, value)
+                return f"{_name(p)}: {len(value)} characters"
+            plain["header"]["stamps"][value[:rng.choice([300, 5000])]] = plain["header"]["capture_time"]
+            return "header.stamps: a long stage name"
+        if kind is Mutation.FUTURE_TIME:
+            h = plain["header"]
+            ahead = rng.choice(FUTURE_S)
+            if h["stamps"] and rng.random() < 0.4:
+                stage = rng.choice(sorted(h["stamps"]))
+                h["stamps"][stage] = h["capture_time"] + ahead
+                return f"header.stamps.{stage} +{ahead} s"
+            h["capture_time"] += ahead
+            if rng.random() < 0.5:
+                h["stamps"] = {k: v + ahead for k, v in h["stamps"].items()}
+            return f"header.capture_time +{ahead} s"
+        if kind is Mutation.ZERO_TIME:
+            h = plain["header"]
+            choice = rng.randrange(4)
+            if choice == 0:
+                del plain["header"]
+                return "header removed"
+            if choice == 1:
+                h["capture_time"] = 0.0
+                return "header.capture_time=0"
+            if choice == 2 and h["stamps"]:
+                h["stamps"][rng.choice(sorted(h["stamps"]))] = 0.0
+                return "a stamp at 0"
+            del h["capture_time"]
+            return "header.capture_time removed"
         if kind is Mutation.SCHEMA_VERSION:
             value = rng.choice([0, 2, 99, -1, 2**63 - 1, "1", None, 1.0, True, [1], {"v": 1}])
             if rng.random() < 0.15:
@@ -188,6 +250,17 @@ class Fuzzer:
         raise AssertionError(kind)
 
 
+def _with_entry(encoded_map: bytes, entry: bytes) -> bytes:
+    """An encoded msgpack map with one more (already encoded) key and value at its end."""
+    first = encoded_map[0]
+    if 0x80 <= first < 0x8F:  # fixmap
+        return bytes([first + 1]) + encoded_map[1:] + entry
+    if first == 0xDE:  # map 16
+        (n,) = struct.unpack(">H", encoded_map[1:3])
+        return b"\xde" + struct.pack(">H", n + 1) + encoded_map[3:] + entry
+    raise AssertionError(f"not a small msgpack map: {first:#x}")
+
+
 def _wrong_values(old: Any) -> list[Any]:
     values: list[Any] = [None, "", "x" * 10_000, -1, 2**63 - 1, -(2**63), 1e308, math.nan, True, [], {}, b"\xff" * 16,
                          [None] * 3, {"deep": [[[[[]]]]]}]
@@ -205,12 +278,49 @@ def _short(v: Any) -> str:
 
 def _accepted(data: bytes, cls: type[Message]) -> bool:
     try:
-        decode(data, cls)
+        msg = decode(data, cls)
     except MessageError:
         return False
-    return True
+    return not untimely(msg.header, time.time(), _SKEW)
 
 
 def fuzz_payloads(valid: Message, n: int, seed: int = 0) -> list[Fuzzed]:
     """`n` mutated payloads of `valid`'s type, every `Mutation` kind in turn; deterministic for a seed."""
     return Fuzzer(seed).payloads(valid, n)
+
+
+def _float_paths(plain: Any) -> list[Path]:
+    return [p for p, v in _leaves(plain) if isinstance(v, float) and p[0] != "header"]
+
+
+def hostile_payloads(valid: Message) -> list[Fuzzed]:
+    """The payloads measured to break a subscriber, derived from `valid`: a 1 kB of nested arrays, a header nested
+    100 000 deep, a 5 MB string, NaN and infinity in a physical quantity, a header a day ahead, no header at all."""
+    cls = type(valid)
+    base = encode(valid)
+    out: list[tuple[Mutation, bytes, str]] = [
+        (Mutation.DEEP, b"\x81\xa3zzz" + b"\x91" * 1000 + b"\xc0", "1 kB nested 1000 deep"),
+        (Mutation.DEEP, b"\x81\xa6header\x81\xa3zzz" + b"\x91" * 100_000 + b"\xc0", "header nested 100000 deep"),
+    ]
+    plain = msgspec.msgpack.decode(base)
+    strings = [p for p, v in _leaves(plain) if isinstance(v, str) and p[0] != "header"]
+    big = msgspec.msgpack.decode(base)
+    if strings:
+        _set(big, strings[0], "x" * (5 * 1024 * 1024))
+    else:
+        big["header"]["stamps"]["x" * 5000] = big["header"]["capture_time"]
+    out.append((Mutation.HUGE_STRING, msgspec.msgpack.encode(big), f"{_name(strings[0]) if strings else 'stamp'}: 5 MB"))
+    for value in (math.nan, math.inf):
+        floats = _float_paths(plain)
+        if floats:
+            bad = msgspec.msgpack.decode(base)
+            _set(bad, floats[0], value)
+            out.append((Mutation.NON_FINITE, msgspec.msgpack.encode(bad), f"{_name(floats[0])}={value}"))
+    ahead = msgspec.msgpack.decode(base)
+    ahead["header"]["capture_time"] += 86400.0
+    ahead["header"]["stamps"] = {k: v + 86400.0 for k, v in ahead["header"]["stamps"].items()}
+    out.append((Mutation.FUTURE_TIME, msgspec.msgpack.encode(ahead), "dated a day ahead"))
+    headless = msgspec.msgpack.decode(base)
+    headless["header"] = {"version": headless["header"]["version"]}  # a default Header(): time 0
+    out.append((Mutation.ZERO_TIME, msgspec.msgpack.encode(headless), "capture_time 0"))
+    return [Fuzzed(kind, data, _accepted(data, cls), what) for kind, data, what in out]

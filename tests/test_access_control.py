@@ -21,6 +21,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from common.autopilot import sim_args
 from common.bus import find_free_port_base
 from common.cli import live_services, query_status
 from common.keys import Keys, Stream
@@ -289,4 +290,4 @@ def test_the_secure_compose_override_gives_every_service_its_own_user_and_isolat
         assert not services["flightlink"].get("ports"), "ground-station forwarding must not be reachable from outside"
         if "sim" in services:
             address = services["sim"]["networks"]["mavlink"]["ipv4_address"]
-            assert services["sim"]["command"] == ["sim", "--mavlink", f"tcp:{address}:5760"]
+            assert services["sim"]["command"] == ["sim", "--mavlink", f"tcp:{address}:5760", *sim_args()]

@@ -48,8 +48,10 @@ class Rig:
     def __init__(self, grammar=None, mapping: ControlMapping | None = None, safety: SafetyRules | None = None,
                  flightlink: bool = True, vehicle_answers: bool = True, **kw):
         self.t = 10_000.0
+        # the wall clock this machine's senders and the arbiter share: it may step (NTP), the monotonic never does
+        self.wall_offset = 0.0
         self.core = Arbiter(grammar or load_grammar(), mapping, safety, clock=lambda: self.t,
-                            wall=lambda: self.t, first_command_id=500, **kw)
+                            wall=lambda: self.t + self.wall_offset, first_command_id=500, **kw)
         self.armed = False
         self.airborne = False
         self.link = LinkState.CONNECTED
@@ -61,12 +63,15 @@ class Rig:
         self.telemetry_on = True
         self.pose = pose()
         self.hand_visible = True
+        self.epoch = 7  # flightlink's control epoch and why it last changed
+        self.interruption = "flightlink started"
         if flightlink:
             self.core.service_alive("flightlink", True)
 
     def header(self, age: float = 0.0) -> Header:
         self.seq += 1
-        return Header(seq=self.seq, capture_time=self.t - age, stamps={"test": self.t})
+        wall = self.t + self.wall_offset
+        return Header(seq=self.seq, capture_time=wall - age, stamps={"test": wall})
 
     def hand(self, visible: bool | None = None, p: PalmPose | None = None, age: float = 0.0) -> bool:
         visible = self.hand_visible if visible is None else visible
@@ -80,7 +85,8 @@ class Rig:
 
     def telemetry(self) -> None:
         self.core.on_telemetry(Telemetry(header=self.header(), link=self.link, armed=self.armed,
-                                         airborne=self.airborne, outcomes=list(self.outcomes[-5:])))
+                                         airborne=self.airborne, outcomes=list(self.outcomes[-5:]),
+                                         control_epoch=self.epoch, interruption=self.interruption))
 
     def vehicle(self, cmd: Command) -> None:
         """Execute each (source, id) once, like flightlink, and report its outcome."""
@@ -88,6 +94,8 @@ class Rig:
             return
         self.executed.append((cmd.action, cmd.command_id))
         why = self.refuse.get(cmd.action, "")
+        if not why and cmd.action in (Action.ARM, Action.TAKEOFF) and cmd.control_epoch != self.epoch:
+            why = "stale control epoch"  # flightlink's rule: consent given before an interruption is void
         if not why:
             if cmd.action is Action.ARM:
                 self.armed = True

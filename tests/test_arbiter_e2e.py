@@ -17,6 +17,7 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import pytest
 
+from common.autopilot import sim_args
 from common.bus import Bus, find_free_port_base
 from common.keys import Stream
 from common.messages import (
@@ -122,7 +123,7 @@ def flight(mesh, *arbiter_args: str) -> Iterator[tuple[Perception, Watch]]:
     """sim + flightlink + arbiter on the mesh, this session as the perception; the logs are shown on failure."""
     _require("services.sim.main", "services.flightlink.main")
     port = find_free_port_base(1)
-    procs = [mesh.start("sim", "--mavlink", f"tcp:127.0.0.1:{port}", "--position-estimate-s", "0"),
+    procs = [mesh.start("sim", "--mavlink", f"tcp:127.0.0.1:{port}", "--position-estimate-s", "0", *sim_args()),
              mesh.start("flightlink", "--link", f"tcp:127.0.0.1:{port}"),
              mesh.start("arbiter", *arbiter_args)]
     try:

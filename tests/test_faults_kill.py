@@ -1,4 +1,4 @@
-"""kill -9 of capture, handpose, gesture or arbiter while flying in CONTROL (issue 8, faults).
+"""kill -9 of capture, handpose, gesture, arbiter or flightlink while flying in CONTROL (faults).
 
 Every service is a real process on a private mesh: sim <- (MAVLink tap) <- flightlink <- arbiter <- gesture, plus
 capture and handpose. The operator's hand is the gesture package's parametric hand published as Hand messages,
@@ -7,16 +7,20 @@ source at a rate so low (one frame per 100 s) that handpose holds its liveliness
 messages into the operator's stream: the arbiter watches both tokens, which is what these tests kill.
 
 What is asserted is what reached the vehicle: the velocity set-points on the MAVLink wire (the tap) and the
-vehicle's state in Telemetry, timed from the kill by message and wire time stamps.
+vehicle's state in Telemetry, timed from the kill by message and wire time stamps. With flightlink itself killed
+there is no Telemetry: what the vehicle did is read from the simulated copter's own trajectory file.
 """
 
 from __future__ import annotations
 
+import csv
 import math
 import time
+from pathlib import Path
 
 import pytest
 
+from common.autopilot import RECOMMENDED_FAILSAFE
 from common.messages import Action
 from services.bench.flying import (
     G,
@@ -126,3 +130,59 @@ def test_kill_9_while_flying_in_control_hovers_then_lands_and_never_resumes_by_i
         assert not climbs, "climbed (took off) by itself after the landing began"
         assert not [c for c in watch.commands_since(t_kill2) if c.action in (Action.ARM, Action.TAKEOFF)]
     assert not late, "; ".join(late)
+
+
+def _trajectory(path: Path) -> list[dict[str, str]]:
+    """The simulated copter's rows so far (it flushes once a second; a half-written last line is left out)."""
+    with path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    return [r for r in rows if r.get("landed_state")]
+
+
+def _until_row(path: Path, what: str, pred, after: float, timeout: float) -> dict[str, str]:
+    deadline = time.monotonic() + timeout
+    while True:
+        row = next((r for r in _trajectory(path) if float(r["time"]) >= after and pred(r)), None)
+        if row is not None:
+            return row
+        if time.monotonic() > deadline:
+            rows = [r for r in _trajectory(path) if float(r["time"]) >= after]
+            last = rows[-1] if rows else None
+            raise AssertionError(f"the simulated copter: no {what} within {timeout:g} s; last row {last}")
+        time.sleep(0.2)  # the file is written by another process: poll it
+
+
+@pytest.mark.slow
+def test_kill_9_of_flightlink_in_control_the_autopilot_lands_by_itself(mesh, tmp_path):
+    """flightlink is the only one talking to the autopilot: when it dies, only the autopilot's own GCS failsafe
+    (which the launchers configure as `omnirace autopilot setup` does) can bring the vehicle down."""
+    traj = tmp_path / "trajectory.csv"
+    timeout = RECOMMENDED_FAILSAFE["FS_GCS_TIMEOUT"]
+    rig = Rig(mesh, arbiter_args=("--takeoff-height", "1.0"), sim_extra=("--trajectory", str(traj)))
+    rig.start_core()
+    with rig.flying() as (op, watch):
+        tap = rig.tap
+        assert tap is not None
+        arm_and_take_off(op, watch, height=1.0)
+        enter_control(op, watch)
+        fly_forward(op, watch, tap)
+        sim = rig.status("sim")
+        assert sim is not None and sim.details["mode"] == "GUIDED" and sim.details["armed"]
+        target = sim.details["velocity_target"]
+        assert target is not None and math.hypot(*target[:2]) > 0.3, f"not flying a velocity demand: {target}"
+
+        t_kill = time.time()
+        rig.procs["flightlink"].kill9()
+        land = _until_row(traj, "failsafe LAND or RTL", lambda r: r["mode"] in ("LAND", "RTL"), t_kill,
+                          timeout + 6)
+        waited = float(land["time"]) - t_kill
+        print(f"kill -9 flightlink: the autopilot in {land['mode']} {waited:.2f} s after the kill "
+              f"(FS_GCS_TIMEOUT {timeout:g} s)")
+        assert waited <= timeout + 1.0, f"{land['mode']} only {waited:.1f} s after the kill (FS_GCS_TIMEOUT {timeout:g} s)"
+        down = _until_row(traj, "touchdown and disarm", lambda r: r["armed"] == "0", float(land["time"]), 40)
+        assert down["landed_state"] == "ON_GROUND" and abs(float(down["down"])) < 0.2, down
+        # between the failsafe and the disarm the vehicle only went down
+        rows = [r for r in _trajectory(traj) if float(land["time"]) <= float(r["time"]) <= float(down["time"])]
+        assert all(r["mode"] == land["mode"] for r in rows), "the failsafe's mode was left before the disarm"
+        if land["mode"] == "LAND":
+            assert max(-float(r["down"]) for r in rows) < -float(land["down"]) + 0.3, "climbed while landing"

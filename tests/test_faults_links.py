@@ -10,6 +10,7 @@ import time
 import pytest
 import zenoh
 
+from common.autopilot import RECOMMENDED_FAILSAFE
 from common.bus import Bus, BusConfig, open_session
 from common.keys import Stream
 from common.messages import Gesture, LinkState
@@ -40,7 +41,9 @@ def _models():
 
 @pytest.mark.slow
 def test_flightlink_restarted_mid_flight_reads_the_vehicle_and_sends_no_stale_setpoint(mesh):
-    rig = Rig(mesh, arbiter_args=("--takeoff-height", "1.0"))
+    # the autopilot's GCS failsafe is not under test here: a restart slowed by a loaded machine must not trip it
+    rig = Rig(mesh, arbiter_args=("--takeoff-height", "1.0"),
+              sim_params={**RECOMMENDED_FAILSAFE, "FS_GCS_TIMEOUT": 10.0})
     rig.start_core()
     with rig.flying() as (op, watch):
         tap = rig.tap
@@ -88,7 +91,9 @@ def test_flightlink_restarted_mid_flight_reads_the_vehicle_and_sends_no_stale_se
         grounded = [c for c in watch.commands_since(t_kill) if c.state in ("ARMED", "DISARMED")]
         assert not grounded, f"the arbiter was told the flying vehicle is on the ground: {grounded[0].note!r}"
 
-        # and the operator's fresh demand gets through the new link
+        # the arbiter left CONTROL when flightlink went and never resumes it by itself: the operator re-enters it,
+        # and the fresh demand gets through the new link
+        enter_control(op, watch)
         op.fly(pitch_deg=25.0)
         tap.until("the fresh forward demand on the new link", lambda w: w.connection == 2 and w.forward > 0.3,
                   after=time.time(), timeout=5)

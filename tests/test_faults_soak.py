@@ -84,14 +84,14 @@ def test_the_baseline_flies_the_pipelines_sim_once_the_services_have_gone(tmp_pa
         pytest.skip(why)
     import time
 
-    from services.bench.e2e import ARBITER_ARGS, baseline, extract_frames
+    from services.bench.e2e import ARBITER_ARGS, HANDOVER_FAILSAFE, baseline, extract_frames
     from services.bench.flying import arm_and_take_off
     from services.bench.rig import Rig
 
     frames = tmp_path / "frames"
     frames.mkdir()
     extract_frames(shared / "videos" / "samples_hand_landmarker_test_video.mp4", frames, limit=60)
-    rig = Rig(mesh, arbiter_args=ARBITER_ARGS)
+    rig = Rig(mesh, arbiter_args=ARBITER_ARGS, sim_params=HANDOVER_FAILSAFE)
     rig.start_core()
     with rig.flying() as (op, watch):
         tap = rig.tap

@@ -7,53 +7,84 @@ import dataclasses
 import enum
 import math
 
-from common.messages import Action, Command, CommandSource, LinkState, Setpoint
+from common.messages import Action, Command, CommandSource, Header, LinkState, Setpoint
 from services.flightlink import core
 from services.flightlink.core import Ack, Cmd, Gate, Limits, Silence, VehicleState
 from services.sim.core import Copter, CopterParams, Result, stick_fraction
 
 ARB, CON = CommandSource.ARBITER, CommandSource.CONSOLE
+WALL0 = 1_800_000_000.0  # the fake wall clock: WALL0 + the fake monotonic clock
+EPOCH = 1000  # the first epoch of a gate built by `gate()`
 
 
-def cmd(source: CommandSource, action: Action = Action.NONE, command_id: int = 0, **sp: float) -> Command:
-    return Command(source=source, action=action, command_id=command_id, setpoint=Setpoint(**sp))
+def gate(**kw) -> Gate:
+    """A Gate whose epochs are 1000, 1001, ... (predictable, unlike the real random ones)."""
+    epochs = iter(range(EPOCH, EPOCH + 1000))
+    return Gate(epoch=lambda: next(epochs), **kw)
+
+
+class Sender:
+    """One sending process: its own session, a rising seq, headers stamped on the fake wall clock when sent."""
+
+    def __init__(self, source: CommandSource, session: int = 0, epoch: int = EPOCH):
+        self.source = source
+        self.session = session or (7 if source is ARB else 9)
+        self.epoch = epoch
+        self.seq = 0
+
+    def __call__(self, action: Action = Action.NONE, command_id: int = 0, at: float = 0.0, **kw) -> Command:
+        self.seq += 1
+        fields = {k: kw.pop(k) for k in ("mode", "height") if k in kw}
+        return Command(header=Header(seq=self.seq, capture_time=WALL0 + at, stamps={self.source.value: WALL0 + at}),
+                       source=self.source, session=self.session, control_epoch=self.epoch, action=action,
+                       command_id=command_id, setpoint=Setpoint(**kw), **fields)
+
+
+def feed(g: Gate, c: Command, now: float):
+    """Deliver `c` at fake time `now` (monotonic `now`, wall `WALL0 + now`)."""
+    return g.on_command(c, now, WALL0 + now)
+
+
+def send(g: Gate, sender: Sender, now: float, action: Action = Action.NONE, command_id: int = 0, **kw):
+    """A Command published and delivered at `now`."""
+    return feed(g, sender(action, command_id, at=now, **kw), now)
 
 
 def test_discrete_action_runs_once_per_source_and_id() -> None:
-    g = Gate()
-    assert g.on_command(cmd(ARB, Action.ARM, 7), 0.0).execute is not None
+    g, arb, con = gate(), Sender(ARB), Sender(CON)
+    assert send(g, arb, 0.0, Action.ARM, 7).execute is not None
     for i in range(1, 40):  # repeated at 20 Hz
-        assert g.on_command(cmd(ARB, Action.ARM, 7), i * 0.05).execute is None
-    assert g.on_command(cmd(ARB, Action.TAKEOFF, 8), 2.0).execute is not None
+        assert send(g, arb, i * 0.05, Action.ARM, 7).execute is None
+    assert send(g, arb, 2.0, Action.TAKEOFF, 8).execute is not None
     # the same id from another source is another action
-    assert g.on_command(cmd(CON, Action.LAND, 8), 2.1).execute is not None
+    assert send(g, con, 2.1, Action.LAND, 8).execute is not None
 
 
 def test_console_wins_over_the_arbiter_while_it_speaks_and_shortly_after() -> None:
-    g = Gate(console_hold_s=3.0)
-    g.on_command(cmd(ARB, forward=1.0), 0.0)
+    g, arb, con = gate(console_hold_s=3.0), Sender(ARB), Sender(CON)
+    send(g, arb, 0.0, forward=1.0)
     assert g.following is ARB and g.setpoint(0.01).forward == 1.0
-    g.on_command(cmd(CON, Action.HOVER, 1), 0.05)
+    send(g, con, 0.05, Action.HOVER, 1)
     assert g.following is CON
-    d = g.on_command(cmd(ARB, Action.TAKEOFF, 9, forward=1.0), 0.1)
+    d = send(g, arb, 0.1, Action.TAKEOFF, 9, forward=1.0)
     assert d.execute is None and "following console" in d.ignored
     assert g.setpoint(0.12).is_zero()  # the console's hover, not the arbiter's 1 m/s
     for i in range(60):  # the arbiter keeps streaming; the console went quiet at 0.05
-        g.on_command(cmd(ARB, forward=1.0), 0.15 + i * 0.05)
+        send(g, arb, 0.15 + i * 0.05, forward=1.0)
     assert g.following is ARB  # 3 s after the console's last message
     assert g.setpoint(3.2).forward == 1.0
 
 
 def test_silence_hovers_then_lands_once_when_airborne() -> None:
-    g = Gate(hover_after_s=0.3, land_after_s=5.0)
-    g.on_command(cmd(ARB, forward=2.0), 0.0)
+    g, arb = gate(hover_after_s=0.3, land_after_s=5.0), Sender(ARB)
+    send(g, arb, 0.0, forward=2.0)
     assert g.setpoint(0.2).forward == 2.0 and g.check_silence(0.2, True) is Silence.NONE
     assert g.setpoint(0.31).is_zero() and g.check_silence(0.31, True) is Silence.HOVER
     assert g.check_silence(5.01, True) is Silence.LAND
     assert g.check_silence(5.1, True) is Silence.HOVER  # LAND is decided once
-    g.on_command(cmd(ARB), 6.0)
+    send(g, arb, 6.0)
     assert g.check_silence(11.1, False) is Silence.HOVER  # on the ground: nothing to land
-    g.on_command(cmd(ARB), 12.0)
+    send(g, arb, 12.0)
     assert g.check_silence(17.1, True) is Silence.LAND  # a new command re-arms the rule
 
 
@@ -62,8 +93,8 @@ def test_limits_clamp_keeping_the_direction() -> None:
     sp = core.clamp_setpoint(Setpoint(forward=3.0, right=4.0, down=-2.0, yaw_rate=-1.0), lim)
     assert math.isclose(math.hypot(sp.forward, sp.right), 2.0) and math.isclose(sp.forward / sp.right, 0.75)
     assert sp.down == -0.5 and sp.yaw_rate == -0.3
-    g = Gate(limits=lim)
-    g.on_command(cmd(ARB, forward=10.0), 0.0)
+    g = gate(limits=lim)
+    send(g, Sender(ARB), 0.0, forward=10.0)
     assert g.setpoint(0.0).forward == 2.0
 
 
@@ -84,11 +115,12 @@ def test_rc_mapping_is_what_the_copter_reads_back() -> None:
 def test_attitude_demand_quaternion_round_trip() -> None:
     from services.sim.link import quaternion_to_euler
 
-    a = core.setpoint_to_attitude(Setpoint(forward=1.0, right=-0.5, down=0.5, yaw_rate=0.4), 1.0, Limits())
+    a = core.setpoint_to_attitude(Setpoint(forward=1.0, right=-0.5, down=0.5, yaw_rate=0.4), 1.0, Limits(),
+                                  [0.0, 0.0, 0.0])
     r, p, y = quaternion_to_euler(a.quaternion())
     assert math.isclose(r, a.roll, abs_tol=1e-9) and math.isclose(p, a.pitch, abs_tol=1e-9)
     assert math.isclose(y, a.yaw, abs_tol=1e-9) and a.pitch < 0 and a.roll < 0 and a.thrust < 0.5
-    big = core.setpoint_to_attitude(Setpoint(forward=50.0), 0.0, Limits(angle=math.radians(15)))
+    big = core.setpoint_to_attitude(Setpoint(forward=50.0), 0.0, Limits(angle=math.radians(15)), [0.0, 0.0, 0.0])
     assert math.isclose(big.pitch, -math.radians(15))
 
 
@@ -218,12 +250,12 @@ def test_link_strings_as_pymavlink_takes_them() -> None:
 
 
 def test_a_gone_source_hovers_at_once_but_lands_on_the_usual_timer() -> None:
-    g = Gate(hover_after_s=0.3, land_after_s=4.0)
-    g.on_command(cmd(ARB, forward=1.0), 0.0)
+    g, arb = gate(hover_after_s=0.3, land_after_s=4.0), Sender(ARB)
+    send(g, arb, 0.0, forward=1.0)
     assert g.source_gone(ARB)
     assert g.setpoint(0.01).is_zero()  # not 0.3 s later
     assert g.check_silence(3.9, True) is Silence.HOVER and g.check_silence(4.01, True) is Silence.LAND
-    g.on_command(cmd(ARB, forward=1.0), 5.0)  # restarted: its new commands count again
+    send(g, Sender(ARB, session=8), 5.0, forward=1.0)  # restarted (a new session): its commands count again
     assert g.setpoint(5.01).forward == 1.0
     assert not g.source_gone(CON)
 
@@ -255,5 +287,5 @@ def test_a_vehicle_state_copy_does_not_change_with_the_original():
     # a mutable field added later must be copied too, not shared with the reader thread's live state
     for f in dataclasses.fields(VehicleState):
         v = getattr(s, f.name)
-        if not isinstance(v, int | float | str | bool | enum.Enum):
+        if not isinstance(v, int | float | str | bool | enum.Enum | tuple | None):  # tuples are immutable
             assert getattr(c, f.name) is not v, f"VehicleState.copy() shares {f.name}"

@@ -3,6 +3,7 @@ flightlink and the sim, Telemetry back. Expected motion is derived from the real
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 import os
@@ -17,6 +18,7 @@ from pathlib import Path
 
 import pytest
 
+from common import autopilot
 from common.bus import Bus
 from common.messages import (
     Action,
@@ -71,12 +73,14 @@ class Pilot(Console):
         return super().command(action, command_id, **kw)
 
     def do(self, action: Action, timeout: float = 20.0, **kw) -> Outcome:
-        """Send a discrete action at 20 Hz until its outcome shows in Telemetry."""
+        """Send a discrete action at 20 Hz until its outcome shows in Telemetry. The test's operator acts:
+        it consents to flightlink's current control epoch first."""
+        self.consent()
         cid = random.randrange(1, 2**31)
         cmd = self.command(action, cid, **kw)
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            self.pub.put(cmd)
+            self.pub.put(self.fresh(cmd))
             with self.cond:
                 self.cond.wait(0.05)
                 t = self.tele
@@ -116,7 +120,7 @@ def start_pair(mesh: Mesh, *flightlink_args: str, sim_args: tuple[str, ...] = ()
     port = free_tcp_port()
     mavlink = mavlink or f"tcp:127.0.0.1:{port}"
     link = link or mavlink
-    mesh.start("sim", "--mavlink", mavlink, "--position-estimate-s", "0", *sim_args)
+    mesh.start("sim", "--mavlink", mavlink, "--position-estimate-s", "0", *autopilot.sim_args(), *sim_args)
     mesh.start("flightlink", "--link", link, "--link-timeout", "1.0", *flightlink_args)
     return mavlink, link
 
@@ -145,7 +149,7 @@ def char(shared: Path) -> dict:
 
 def test_arm_refused_then_accepted_takeoff_velocity_hover_silence_land(mesh: Mesh, char: dict) -> None:
     port = free_tcp_port()
-    mesh.start("sim", "--mavlink", f"tcp:127.0.0.1:{port}", "--position-estimate-s", "3")
+    mesh.start("sim", "--mavlink", f"tcp:127.0.0.1:{port}", "--position-estimate-s", "3", *autopilot.sim_args())
     mesh.start("flightlink", "--link", f"tcp:127.0.0.1:{port}", "--land-after", "2.0", "--console-hold", "0.5")
     try:
         with mesh.session() as s:
@@ -217,7 +221,7 @@ def test_console_command_cli_prints_outcome_and_exit_codes(mesh: Mesh) -> None:
         r = console("disarm")
         assert r.returncode == 0 and "disarmed" in r.stdout, r
         r = console("arm", "--vehicle", "nobody-here")
-        assert r.returncode == 3 and "timeout" in r.stdout, r
+        assert r.returncode == 3 and "no telemetry from flightlink within 10 s" in r.stdout, r
     except AssertionError:
         dump(mesh)
         raise
@@ -266,7 +270,7 @@ def test_link_loss_is_reported_and_recovered(mesh: Mesh) -> None:
             assert t.heartbeat_age > 1.0
             o = pilot.do(Action.ARM)
             assert not o.ok and "no link" in o.message
-            mesh.start("sim", "--mavlink", mavlink, "--position-estimate-s", "0")
+            mesh.start("sim", "--mavlink", mavlink, "--position-estimate-s", "0", *autopilot.sim_args())
             pilot.until("link back", lambda t: t.link is LinkState.CONNECTED, 15)
             # the streams were asked for again on the new link: positions flow
             pilot.until("position again", lambda t: t.has_position and 0 <= t.heartbeat_age < 1.0, 5)
@@ -395,7 +399,9 @@ def test_attitude_output_leans_the_copter_forward(mesh: Mesh) -> None:
             start = list(pilot.tele.position_ned)
             pilot.stream(Setpoint(forward=1.0), 1.5)
             t = pilot.tele
-            assert t.attitude[1] < -0.05  # nose down: SET_ATTITUDE_TARGET reached the autopilot
+            # nose down: SET_ATTITUDE_TARGET reached the autopilot (near the demanded speed the speed loop only
+            # leans against drag)
+            assert t.attitude[1] < -0.02
             assert t.position_ned[0] - start[0] > 0.2 and abs(altitude(t) - 1.0) < 0.2  # thrust 0.5 holds height
     except AssertionError:
         dump(mesh)
@@ -489,6 +495,30 @@ def test_packets_from_another_system_do_not_become_the_vehicle(mesh: Mesh) -> No
             t = pilot.until("fresh telemetry", lambda t: t.heartbeat_age < 0.3, 3)
             assert not t.armed and t.mode == "STABILIZE"  # still the simulated vehicle, system 1
             assert _status(s, mesh, "flightlink").details["autopilot_system"] == 1
+    except AssertionError:
+        dump(mesh)
+        raise
+
+
+def test_the_envelope_stops_a_spoofed_climb_at_the_ceiling_and_a_run_at_the_radius(mesh: Mesh, tmp_path: Path) -> None:
+    trajectory = tmp_path / "trajectory.csv"
+    start_pair(mesh, "--max-altitude", "4", "--max-radius", "5", "--land-after", "30",
+               sim_args=("--trajectory", str(trajectory)))
+    try:
+        with mesh.session() as s:
+            pilot = Pilot(Bus(s, mesh.cfg))
+            pilot.until("link", connected, 15)
+            assert pilot.do(Action.ARM).ok
+            home = list(pilot.tele.position_ned)
+            assert pilot.do(Action.TAKEOFF, height=2.0).ok
+            pilot.stream(Setpoint(forward=2.0, down=-1.0), 12.0)  # climbing and running away, far beyond both
+        next(p for p in mesh.procs if p.name == "sim").terminate()  # flushes the trajectory
+        with trajectory.open() as f:
+            rows = [r for r in csv.DictReader(f) if r["armed"] == "1"]
+        heights = [-float(r["down"]) for r in rows]
+        away = [math.hypot(float(r["north"]) - home[0], float(r["east"]) - home[1]) for r in rows]
+        assert 3.5 < max(heights) <= 4.0 + 0.3
+        assert 4.0 < max(away) <= 5.0 + 0.5
     except AssertionError:
         dump(mesh)
         raise

@@ -1,6 +1,7 @@
 """Every input key of every service, fuzzed (tests/fuzz.py) against the real service process over Zenoh.
 
-For each service: a few hundred mutated payloads per input key, each sent once the service has taken the
+For each service: the payloads measured to break a subscriber (`hostile_payloads`: deep nesting, huge strings,
+non-finite numbers, a lying clock), then a few hundred mutated payloads per input key, each sent once the service has taken the
 previous one (the keys are latest-only: a newer sample would replace one not yet taken). Then: the process is
 alive, its status counts every payload the decoder refuses as rejected, and it still answers a valid message.
 For the arbiter and flightlink, nothing outside the configured limits ever comes out: every Command the
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import csv
 import importlib
+import itertools
 import math
 import os
 import socket
@@ -24,6 +26,7 @@ import msgspec
 import pytest
 import zenoh
 
+from common.autopilot import sim_args
 from common.bus import encoding_for
 from common.cli import query_status
 from common.keys import STREAMS, Stream
@@ -45,8 +48,9 @@ from common.messages import (
     decode,
     encode,
     new_header,
+    new_session_id,
 )
-from tests.fuzz import Fuzzed, Mutation, fuzz_payloads
+from tests.fuzz import Fuzzed, Mutation, fuzz_payloads, hostile_payloads
 from tests.samples import samples
 from tests.support import Mesh, ServiceProcess
 
@@ -171,6 +175,29 @@ def _marker() -> Header:
     return new_header("fuzz", 987654)
 
 
+def _jpeg_frame(jpeg: bytes, width: int, height: int) -> Frame:
+    return Frame(header=new_header("fuzz", 5), source="fuzz", width=width, height=height,
+                 color_format=ColorFormat.JPEG, jpeg=jpeg)
+
+
+def jpeg_bombs() -> list[Fuzzed]:
+    """Decodable Frames whose JPEG header claims a huge image (631 bytes of 16000x16000 cost 3.7 s and 1.5 GB)."""
+    import struct
+
+    import cv2
+    import numpy as np
+
+    ok, buf = cv2.imencode(".jpg", np.zeros((16, 16, 3), np.uint8))
+    assert ok
+    out = []
+    for claim, (w, h) in ((16000, (64, 48)), (16000, (8192, 8192)), (8192, (8192, 8192))):
+        data = bytearray(buf.tobytes())
+        struct.pack_into(">HH", data, data.find(b"\xff\xc0") + 5, claim, claim)
+        out.append(Fuzzed(Mutation.HUGE_ARRAY, encode(_jpeg_frame(bytes(data), w, h)), True,
+                          f"JPEG claiming {claim}x{claim} in {w}x{h}"))
+    return out
+
+
 # ---------------------------------------------------------------------------------------------------------
 
 
@@ -203,7 +230,8 @@ def test_handpose_survives_fuzzed_frames(mesh):
     proc = mesh.start("handpose", "--hand-model", str(model), timeout=60)
     bgr = _fresh(_sample(Frame, lambda f: f.color_format is ColorFormat.BGR8))
     jpeg = _fresh(_sample(Frame, lambda f: f.color_format is ColorFormat.JPEG))
-    payloads = fuzz_payloads(bgr, N - N // 3, seed=101) + fuzz_payloads(jpeg, N // 3, seed=102)
+    payloads = (hostile_payloads(bgr) + jpeg_bombs() + fuzz_payloads(bgr, N - N // 3, seed=101)
+                + fuzz_payloads(jpeg, N // 3, seed=102))
     with mesh.session() as s:
         hands = Watch(s, mesh.cfg.keys.stream(Stream.HAND), Hand)
         result = feed(s, mesh, proc, Stream.FRAME, payloads)
@@ -228,7 +256,7 @@ def test_gesture_survives_fuzzed_hands(mesh):
     proc = mesh.start("gesture", timeout=60)
     detected = _fresh(_sample(Hand, lambda h: h.detected))
     lost = _fresh(_sample(Hand, lambda h: not h.detected))
-    payloads = fuzz_payloads(detected, N - N // 4, seed=201) + fuzz_payloads(lost, N // 4, seed=202)
+    payloads = hostile_payloads(detected) + fuzz_payloads(detected, N - N // 4, seed=201) + fuzz_payloads(lost, N // 4, seed=202)
     with mesh.session() as s:
         gestures = Watch(s, mesh.cfg.keys.stream(Stream.GESTURE), Gesture)
         result = feed(s, mesh, proc, Stream.HAND, payloads)
@@ -284,7 +312,7 @@ def test_arbiter_survives_fuzzed_hands_gestures_and_telemetry_and_never_exceeds_
             assert time.monotonic() < deadline, "the arbiter never took the telemetry"
         telemetry_pub.undeclare()
         for seed, (stream, base) in enumerate(bases.items(), start=301):
-            result = feed(s, mesh, proc, stream, fuzz_payloads(base, N, seed=seed))
+            result = feed(s, mesh, proc, stream, hostile_payloads(base) + fuzz_payloads(base, N, seed=seed))
             _check_counts(result)
         marker = _marker()
         hand = msgspec.structs.replace(bases[Stream.HAND], header=marker)
@@ -325,17 +353,26 @@ def test_flightlink_survives_fuzzed_commands_and_the_vehicle_stays_within_its_li
     port = _free_port()
     traj = tmp_path / "trajectory.csv"
     sim = mesh.start("sim", "--mavlink", f"tcp:127.0.0.1:{port}", "--position-estimate-s", "0", "--trajectory", str(traj),
-               timeout=60)
+                     *sim_args(), timeout=60)
     proc = mesh.start("flightlink", "--link", f"tcp:127.0.0.1:{port}", "--max-speed", str(max_speed),
                       "--max-climb", str(max_climb), timeout=60)
     with mesh.session() as s:
         telemetry = Watch(s, mesh.cfg.keys.stream(Stream.TELEMETRY), Telemetry)
         cmd_pub = _matched_publisher(s, mesh.cfg.keys.stream(Stream.COMMAND), Command)
 
+        # one sender, as the arbiter is: its session, a seq that rises with every publication, the vehicle's epoch
+        session, seq = new_session_id(), itertools.count(1)
+
+        def fresh(cmd: Command) -> bytes:
+            return encode(msgspec.structs.replace(cmd, header=new_header("fuzz", next(seq)), session=session,
+                                                  control_epoch=epoch()))
+
+        def epoch() -> int:
+            return telemetry.got[-1].control_epoch if telemetry.got else 0
+
         def send(action: Action, command_id: int, **kw: object) -> Callable[[], None]:
             def put() -> None:
-                cmd_pub.put(encode(Command(header=new_header("fuzz", command_id), source=CommandSource.ARBITER,
-                                           action=action, command_id=command_id, **kw)))
+                cmd_pub.put(fresh(Command(source=CommandSource.ARBITER, action=action, command_id=command_id, **kw)))
             return put
 
         def outcome(command_id: int) -> Callable[[Message], bool]:
@@ -347,22 +384,24 @@ def test_flightlink_survives_fuzzed_commands_and_the_vehicle_stays_within_its_li
         _until(telemetry.expect(lambda t: t.airborne and t.position_ned[2] < -1.8 and abs(t.velocity_ned[2]) < 0.2),
                send(Action.TAKEOFF, 2, height=2.0), 60, f"no take-off:\n{proc.output[-3000:]}")
         # every fuzzed Command starts from one that demands far more than the limits
-        wild = Command(header=new_header("fuzz", 3), source=CommandSource.ARBITER,
-                       setpoint=Setpoint(forward=40.0, right=-40.0, down=-20.0, yaw_rate=9.0))
+        wild = decode(fresh(Command(source=CommandSource.ARBITER,
+                                    setpoint=Setpoint(forward=40.0, right=-40.0, down=-20.0, yaw_rate=9.0))), Command)
         fuzz_start = time.time()
-        payloads = fuzz_payloads(wild, N, seed=401)
+        payloads = hostile_payloads(wild) + fuzz_payloads(wild, N, seed=401)
         result = feed(s, mesh, proc, Stream.COMMAND, payloads)
         _check_counts(result)
         # Then long enough for the vehicle to reach any speed it is sent to: the wild demand at the arbiter's rate,
         # each tick followed by one of the fuzzed Commands that decode (huge finite numbers, ints for floats, a
         # missing setpoint, ...), the ones that reach the clamping code.
-        decodable = [p.data for p in payloads if p.accepted]
+        # Each goes out with a fresh header of the sender, as a live one would: a repeated header is refused
+        # before the clamping code.
+        decodable = [decode(p.data, Command) for p in payloads if p.accepted]
         assert decodable
         end = time.monotonic() + 5.0
         i = 0
         while time.monotonic() < end:
-            cmd_pub.put(encode(wild))
-            cmd_pub.put(decodable[i % len(decodable)])
+            cmd_pub.put(fresh(wild))
+            cmd_pub.put(fresh(decodable[i % len(decodable)]))
             i += 1
             time.sleep(0.05)  # a steady 20 Hz stream, as the arbiter sends
         fuzz_end = time.time()
@@ -387,3 +426,65 @@ def test_flightlink_survives_fuzzed_commands_and_the_vehicle_stays_within_its_li
     assert fastest >= 0.8 * max_speed, f"the vehicle never flew near its limit ({fastest:.2f} m/s): the check proves nothing"
     print(f"flightlink fuzz: {fuzz_end - fuzz_start:.1f} s, fastest horizontal {fastest:.2f} m/s over {len(rows)} "
           f"trajectory rows, {len(seen)} telemetry messages")
+
+
+def _sim_armed_since(path: Path) -> float | None:
+    """The wall time of the simulated copter's first armed trajectory row, None if it never armed."""
+    with path.open() as f:
+        rows = [r for r in csv.DictReader(f) if r["time"] and r["armed"] == "1"]
+    return float(rows[0]["time"]) if rows else None
+
+
+def test_flightlink_refuses_lying_and_hostile_commands_and_then_obeys_a_valid_one(mesh, tmp_path):
+    _require("services.flightlink.main")
+    _require("services.sim.main")
+    port = _free_port()
+    traj = tmp_path / "trajectory.csv"
+    sim = mesh.start("sim", "--mavlink", f"tcp:127.0.0.1:{port}", "--position-estimate-s", "0", "--trajectory",
+                     str(traj), *sim_args(), timeout=60)
+    proc = mesh.start("flightlink", "--link", f"tcp:127.0.0.1:{port}", timeout=60)
+    session, seq = new_session_id(), [0]
+
+    def command(action: Action, command_id: int, epoch: int) -> Command:
+        seq[0] += 1
+        return Command(header=new_header("fuzz", seq[0]), source=CommandSource.ARBITER, session=session,
+                       control_epoch=epoch, action=action, command_id=command_id)
+
+    with mesh.session() as s:
+        telemetry = Watch(s, mesh.cfg.keys.stream(Stream.TELEMETRY), Telemetry)
+        cmd_pub = _matched_publisher(s, mesh.cfg.keys.stream(Stream.COMMAND), Command)
+        connected = telemetry.expect(lambda t: t.link is LinkState.CONNECTED and t.has_position)
+        _until(connected, lambda: cmd_pub.put(encode(command(Action.NONE, 0, 0))), 60,
+               f"flightlink never connected to the sim:\n{proc.output[-3000:]}")
+        epoch = telemetry.got[-1].control_epoch  # the epoch the operator would consent to now
+        now = time.time()
+        lying = []
+        for i, header in enumerate([
+            Header(seq=1, capture_time=now + 86400, stamps={"arbiter": now + 86400}),  # a clock a day ahead
+            Header(seq=1, capture_time=now + 5, stamps={"arbiter": now + 5}),
+            Header(),  # no time at all: nothing downstream could tell it is stale
+        ]):
+            arm = Command(header=header, source=CommandSource.ARBITER, session=new_session_id(), control_epoch=epoch,
+                          action=Action.ARM, command_id=100 + i)
+            lying.append(Fuzzed(Mutation.FUTURE_TIME if header.capture_time else Mutation.ZERO_TIME, encode(arm),
+                                False, f"ARM dated {header.capture_time - now:+.0f} s"))
+        payloads = lying + hostile_payloads(command(Action.ARM, 200, epoch))
+        assert not any(p.accepted for p in payloads)
+        result = feed(s, mesh, proc, Stream.COMMAND, payloads)
+        _check_counts(result)
+        assert result["after"].state.value == "running"
+        # what the vehicle does next can only come from this valid ARM
+        armed_asked = time.time()
+        cid = 300
+        _until(telemetry.expect(lambda t: any(o.command_id == cid and o.ok for o in t.outcomes)),
+               lambda: cmd_pub.put(encode(command(Action.ARM, cid, epoch))), 60,
+               f"flightlink does not obey a valid ARM after the hostile commands:\n{proc.output[-3000:]}")
+        sim_status = _status(s, mesh, "sim")
+        assert sim_status.details["armed"] is True, sim_status.details
+        executed = {o.command_id for t in telemetry.got for o in t.outcomes}
+        status = _status(s, mesh, "flightlink")
+    assert executed.isdisjoint({100, 101, 102, 200}), executed
+    assert status.state.value == "running" and status.rejected >= len(payloads)
+    sim.terminate()  # flushes the trajectory
+    first_armed = _sim_armed_since(traj)
+    assert first_armed is not None and first_armed >= armed_asked - 0.01, (first_armed, armed_asked)

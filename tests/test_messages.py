@@ -23,6 +23,7 @@ from common.messages import (
     MessageError,
     SchemaVersionError,
     Setpoint,
+    Telemetry,
     decode,
     encode,
     to_builtins,
@@ -66,7 +67,7 @@ def _mutate(msg, **fields):
         cur = plain
         *path, last = k.split("__")
         for p in path:
-            cur = cur[p]
+            cur = cur[int(p)] if isinstance(cur, list) else cur[p]
         cur[last] = v
     return msgspec.msgpack.encode(plain)
 
@@ -84,16 +85,16 @@ def test_unknown_schema_version_is_a_typed_error():
     [
         (Gesture, {"label": "six"}, "label"),
         (Gesture, {"confidence": "high"}, "confidence"),
-        (Gesture, {"confidence": 1.5}, r"outside \[0, 1\]"),
+        (Gesture, {"confidence": 1.5}, "confidence"),
         (Hand, {"landmarks_px__shape": [20, 2]}, "bytes"),
         (Hand, {"landmarks_px__dtype": "<i8"}, "dtype"),
         (Hand, {"score": math.nan}, "score"),
-        (Command, {"setpoint__forward": math.inf}, "finite"),
+        (Command, {"setpoint__forward": math.inf}, "setpoint.forward"),
         (Command, {"source": "somebody"}, "source"),
         (Frame, {"width": 65}, "color"),
         (Frame, {"depth_scale": math.nan}, "depth_scale"),
-        (Gesture, {"header__capture_time": math.inf}, "header times"),
-        (Gesture, {"header__stamps": {"capture": -1.0}}, "header times"),
+        (Gesture, {"header__capture_time": math.inf}, "capture_time"),
+        (Gesture, {"header__stamps": {"capture": -1.0}}, "stamps"),
         (Hand, {"landmarks_px__data": np.full((21, 2), np.nan, np.float32).tobytes()}, "finite"),
     ],
 )
@@ -172,3 +173,71 @@ def test_user_key_expressions_resolve_relative_to_the_vehicle():
     assert keys.resolve("omnirace/*/command") == "omnirace/*/command"
     assert keys.retarget("omnirace/d1/status/arbiter") == "omnirace/d2/status/arbiter"
     assert keys.retarget("other/d1/x") == "other/d1/x"
+
+
+@pytest.mark.parametrize("cls", MESSAGE_TYPES, ids=lambda c: c.SCHEMA)
+@pytest.mark.parametrize("depth", [1000, 100_000])
+def test_deeply_nested_payloads_are_a_message_error(cls, depth):
+    # a 1 kB map whose unknown field holds nested one-element arrays: msgspec recurses to skip it
+    deep = b"\x81\xa3zzz" + b"\x91" * depth + b"\xc0"
+    with pytest.raises(MessageError):
+        decode(deep, cls)
+    inside_header = b"\x81\xa6header\x81\xa3zzz" + b"\x91" * depth + b"\xc0"
+    with pytest.raises(MessageError):
+        decode(inside_header, cls)
+
+
+def test_a_payload_longer_than_its_type_allows_is_refused_before_parsing():
+    with pytest.raises(MessageError, match="exceeds"):
+        decode(b"\x00" * (2 * 1024 * 1024), Command)
+
+
+@pytest.mark.parametrize(
+    "cls, fields, match",
+    [
+        (Telemetry, dict(position_ned=[math.nan, 0.0, 0.0]), "position_ned"),
+        (Telemetry, dict(position_ned=[0.0, 0.0, math.inf]), "position_ned"),
+        (Telemetry, dict(position_ned=[0.0, 0.0]), "position_ned"),
+        (Telemetry, dict(velocity_ned=[0.0, -math.inf, 0.0]), "velocity_ned"),
+        (Telemetry, dict(attitude=[math.nan, 0.0, 0.0]), "attitude"),
+        (Telemetry, dict(battery_voltage=math.nan), "battery_voltage"),
+        (Telemetry, dict(heartbeat_age=math.inf), "heartbeat_age"),
+        (Telemetry, dict(status_text="x" * 5_000_000), "exceeds|status_text"),
+        (Telemetry, dict(mode="x" * 10_000), "mode"),
+        (Telemetry, dict(control_epoch=-1), "control_epoch"),
+        (Telemetry, dict(outcomes__0__command_id=-5), "command_id"),
+        (Command, dict(command_id=-1), "command_id"),
+        (Command, dict(session=-1), "session"),
+        (Command, dict(control_epoch=-3), "control_epoch"),
+        (Command, dict(speed=-1_000_000), "speed"),
+        (Command, dict(speed=1_000_000), "speed"),
+        (Command, dict(setpoint__yaw_rate=math.nan), "yaw_rate"),
+        (Command, dict(setpoint__down=1e300), "down"),
+        (Command, dict(note="n" * 100_000), "note"),
+    ],
+)
+def test_commands_and_telemetry_are_bounded(cls, fields, match):
+    msg = next(m for m in samples() if isinstance(m, cls))
+    data = _mutate(msg, **fields)
+    with pytest.raises(MessageError, match=match):
+        decode(data, cls)
+
+
+def test_frames_bigger_than_any_camera_are_refused():
+    frame = next(m for m in samples() if isinstance(m, Frame) and m.jpeg is not None)
+    with pytest.raises(MessageError, match="width"):
+        decode(_mutate(frame, width=16000, height=16000), Frame)
+
+
+def test_the_generated_schema_states_the_bounds():
+    command = msgspec.json.schema(Command)["$defs"]
+    assert command["Command"]["properties"]["speed"]["minimum"] >= 1
+    assert command["Command"]["properties"]["speed"]["maximum"] <= 10
+    assert command["Command"]["properties"]["command_id"]["minimum"] == 0
+    assert command["Command"]["properties"]["note"]["maxLength"] <= 4096
+    assert "maximum" in command["Setpoint"]["properties"]["forward"]
+    header = command["Header"]["properties"]
+    assert header["capture_time"]["minimum"] == 0 and "exclusiveMaximum" in header["capture_time"]
+    telemetry = msgspec.json.schema(Telemetry)["$defs"]["Telemetry"]["properties"]
+    assert telemetry["position_ned"]["minItems"] == telemetry["position_ned"]["maxItems"] == 3
+    assert "maximum" in telemetry["position_ned"]["items"]

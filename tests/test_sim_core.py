@@ -331,3 +331,47 @@ def test_guided_attitude_thrust_climbs_and_yaw_is_followed() -> None:
     run(c, 2.0, cmd)
     assert c.altitude > 2.3 and -c.vel[2] > 0.3  # thrust above 0.5 climbs
     assert abs(c.yaw - target_yaw) < 0.05
+
+
+def test_mode_change_by_another_gcs_then_the_guided_stream_resumes(char: dict) -> None:
+    """Recording 10: A streams N 1 m/s in GUIDED (with centred RC overrides); B switches to LOITER, later back to
+    GUIDED. LOITER ignores A's set-points and brakes; GUIDED flies A's stream again from A's next set-point."""
+    rec = char["10_mode_change_by_other"]
+    c = flying()
+    sticks = [1500, 1500, 1500, 1500, None, None, None, None]
+    answers: list[bool] = []
+    ts, vx, flown = [], [], []
+
+    def a_sends(north: float) -> Callable[[Copter], None]:
+        def send(c: Copter) -> None:
+            c.override_rc(sticks)
+            answers.append(c.set_velocity(north, 0.0, 0.0, None))
+        return send
+
+    def leg(seconds: float, north: float, offset: float = 0.0) -> None:
+        cmd = every(SETPOINT_PERIOD, a_sends(north))
+        ts.clear(), vx.clear(), flown.clear()
+        if offset:
+            run(c, offset, lambda c, t: (ts.append(t), vx.append(c.vel[0]), flown.append(c.velocity_flown)))
+        run(c, seconds - offset, lambda c, t: (cmd(c, t), ts.append(offset + t), vx.append(c.vel[0]),
+                                               flown.append(c.velocity_flown)))
+
+    c.drain_texts()
+    leg(2.0, 0.0)
+    leg(4.0, 1.0)  # the recording's protocol: zero 2 s, then N 1 m/s; B's LOITER 4 s later
+    assert near(c.vel[0], rec["vx_at_loiter_cmd"], 0.05)
+    assert c.set_mode("LOITER", 5) is Result.ACCEPTED  # from B: commands are not restricted to the GCS sysid
+    answers.clear()
+    leg(rec["B_guided_cmd_s"] - rec["B_loiter_cmd_s"], 1.0)
+    assert answers and not any(answers) and c.drain_texts() == []  # ignored, silently
+    below = next(t for t, v in zip(ts, vx, strict=True) if v < 0.1)
+    assert near(below, rec["loiter_speed_below_0.1_after_s"], 0.2)
+    assert abs(c.vel[0]) < 0.05
+    assert c.set_mode("GUIDED", 4) is Result.ACCEPTED
+    answers.clear()
+    leg(5.0, 1.0, offset=rec["first_A_setpoint_after_guided_cmd_s"])
+    assert all(answers)
+    assert all(f is None for t, f in zip(ts, flown, strict=True) if t < rec["first_A_setpoint_after_guided_cmd_s"])
+    assert flown[-1] == (1.0, 0.0, 0.0)
+    for key, level in (("vx_ge_0.5_after_guided_s", 0.5), ("vx_ge_0.9_after_guided_s", 0.9)):
+        assert near(next(t for t, v in zip(ts, vx, strict=True) if v >= level), rec[key], 0.2), key

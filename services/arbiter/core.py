@@ -1,9 +1,15 @@
 """The arbiter's pure core: gestures + hand + telemetry + liveliness in, one `Command` out (ARCHITECTURE §6).
 
 No bus here: the shell feeds messages and liveliness events in and publishes `command()` at a steady rate (and
-at once whenever an input changed the output). Time comes from injectable clocks, so every rule can be tested
-with a fake clock: `clock` (monotonic seconds) drives all timers, `wall` (epoch seconds) is only compared with
-the capture time in message headers.
+at once whenever an input changed the output, within `Pacer`'s bound). Time comes from injectable clocks, so
+every rule can be tested with a fake clock: `clock` (monotonic seconds, read when a message arrives) drives all
+timers and the CONTROL filters; `wall` (epoch seconds) is only compared with the capture time in message
+headers, to refuse a message whose age cannot be trusted. A sender's clock is never a time base: a skewed or
+stepped wall clock can refuse input, never freeze or speed up a filter.
+
+Nothing resumes by itself: the arbiter adopts flightlink's `control_epoch` only when the operator's gesture
+sequence arms, takes off or enters CONTROL, and leaves CONTROL (hover) as soon as telemetry shows another epoch,
+a lost link or no flightlink, saying why.
 
 State: DISARMED / ARMED (on the ground), TAKING_OFF, FLYING (hovering, gestures are commands), CONTROL (the
 hand flies), LANDING. What telemetry says wins: a vehicle that is not airborne gets no setpoints, whatever the
@@ -17,7 +23,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, get_args
 
 from common.config import ConfigError, option
 from common.messages import (
@@ -29,9 +35,11 @@ from common.messages import (
     Hand,
     Header,
     LinkState,
+    Name,
     Setpoint,
     Telemetry,
     new_header,
+    new_session_id,
 )
 from services.arbiter.control import ControlMapping, PoseMapper
 from services.arbiter.grammar import MAX_SPEED, MIN_SPEED, Grammar, Phase, Rule, RuleAction
@@ -50,6 +58,10 @@ _DISCRETE = {
     RuleAction.HOVER: Action.HOVER,
 }
 _AIRBORNE_PHASES = (Phase.FLYING, Phase.CONTROL)
+_DROP_LOG_S = 5.0  # one warning per this many seconds of dropped input
+# A note quotes flightlink's words (an outcome, an interruption); one longer than a Command may carry would make
+# every Command undecodable, i.e. silence.
+_NOTE_MAX = get_args(Name)[1].max_length
 
 
 @dataclass(frozen=True)
@@ -67,6 +79,8 @@ class SafetyRules:
     lost_land_s: float = option(10.0, "land when the hand stays out of view this long while flying, seconds")
     action_repeat_s: float = option(1.0, "repeat a discrete action with its id this long unless its outcome "
                                          "arrives first, seconds")
+    retry_s: float = option(5.0, "an automatic action flightlink refused (a land while it follows the console) "
+                                 "is tried again no sooner than this, seconds")
     takeoff_timeout_s: float = option(20.0, "give up a take-off that is not airborne after this long, seconds")
     landed_settle_s: float = option(3.0, "after touchdown, still armed this long: back to ARMED, seconds")
 
@@ -79,6 +93,7 @@ class SafetyRules:
             raise ConfigError(f"--telemetry-stale-s {self.telemetry_stale_s}: must be 0.1..10 seconds")
         for flag, v in (("--control-timeout-s", self.control_timeout_s), ("--stale-land-s", self.stale_land_s),
                         ("--lost-land-s", self.lost_land_s), ("--action-repeat-s", self.action_repeat_s),
+                        ("--retry-s", self.retry_s),
                         ("--takeoff-timeout-s", self.takeoff_timeout_s), ("--landed-settle-s", self.landed_settle_s)):
             if not 0 < v <= 600:
                 raise ConfigError(f"{flag} {v}: must be in (0, 600] seconds")
@@ -117,6 +132,7 @@ class Arbiter:
         clock: Callable[[], float] = time.monotonic,
         wall: Callable[[], float] = time.time,
         first_command_id: int | None = None,
+        session: int | None = None,
     ):
         if not MIN_SPEED <= speed <= MAX_SPEED:
             raise ValueError(f"speed coefficient {speed} outside {MIN_SPEED}..{MAX_SPEED}")
@@ -132,6 +148,14 @@ class Arbiter:
         # Ids start from the wall clock in milliseconds: flightlink executes each (source, id) once, so a
         # restarted arbiter must never reuse an id it sent before.
         self._next_id = int(wall() * 1000) if first_command_id is None else first_command_id
+        # With header.seq (the shell's, rising per publication) it lets flightlink refuse a replayed Command.
+        self.session = new_session_id() if session is None else session
+        # The telemetry epoch the operator last consented to; 0 until then, so nothing older is ever flown.
+        self.control_epoch = 0
+        self._seen_epoch: int | None = None
+        self._refused_at: dict[Action, float] = {}  # when flightlink last refused an action of ours
+        self.dropped = {"stale": 0, "future": 0}
+        self._drop_logged = -math.inf
         self._issued: dict[int, Action] = {}
         self._pending: _Pending | None = None
         self.last_action = ""
@@ -145,7 +169,6 @@ class Arbiter:
         self._tele_time = -math.inf
         self._hand: Hand | None = None
         self._hand_time = -math.inf
-        self._hand_t = 0.0
         self._gesture: Gesture | None = None
         self._gesture_time = -math.inf
         self._hand_lost_since: float | None = None
@@ -166,13 +189,12 @@ class Arbiter:
     def on_hand(self, hand: Hand) -> bool:
         before = self._signature()
         now = self.clock()
-        if self._too_old(hand.header):
+        if self._untimely(hand.header, now):
             self._evaluate(now)
             return self._signature() != before
         if now - self._hand_time > self.safety.stale_s:
             self.mapper.restart_filters()  # a gap: the filters' derivative is meaningless
         self._hand, self._hand_time, self._lineage = hand, now, hand.header
-        self._hand_t = hand.header.capture_time if hand.header.capture_time > 0 else self.wall()
         if hand.detected:
             self._hand_lost_since = None
         elif self._hand_lost_since is None:
@@ -184,11 +206,12 @@ class Arbiter:
         before = self._signature()
         now = self.clock()
         t = self.grammar.timing
+        untimely = self._untimely(gesture.header, now)
         usable = (
             gesture.hand_detected
             and gesture.label is not GestureLabel.NONE
             and gesture.confidence >= t.min_confidence
-            and not self._too_old(gesture.header)
+            and not untimely
         )
         label = gesture.label if usable else None
         hold = self._hold
@@ -196,7 +219,7 @@ class Arbiter:
         if label != hold.label or now - hold.last > self.safety.stale_s:
             self._hold = hold = _Hold(label=label, since=now)
         hold.last = now
-        if not self._too_old(gesture.header):
+        if not untimely:
             self._gesture, self._gesture_time, self._lineage = gesture, now, gesture.header
         if hold.label is not None and not hold.counted and now - hold.since >= t.hold_s - 1e-9:
             hold.counted = True
@@ -243,13 +266,15 @@ class Arbiter:
         return Command(
             header=header,
             source=CommandSource.ARBITER,
+            session=self.session,
+            control_epoch=self.control_epoch,
             action=pending.action if pending else Action.NONE,
             command_id=pending.command_id if pending else 0,
             setpoint=self._setpoint(),
             height=pending.height if pending else 0.0,
             speed=self.speed,
             state=self.phase.name,
-            note=self.note,
+            note=_clip(self.note),
         )
 
     @property
@@ -273,6 +298,8 @@ class Arbiter:
             "setpoint": [round(v, 3) for v in (sp.forward, sp.right, sp.down, sp.yaw_rate)],
             "services": {k: ("alive" if v else "gone") for k, v in sorted(self._alive.items())},
             "neutral_pose": list(self.mapper.neutral) if self.mapper.neutral else None,
+            "control_epoch": self.control_epoch,
+            "dropped": dict(self.dropped),
         }
 
     # ------------------------------------------------------------------------------------------------------
@@ -288,9 +315,21 @@ class Arbiter:
             return _ZERO
         return self._demand
 
-    def _too_old(self, header: Header) -> bool:
+    def _untimely(self, header: Header, now: float) -> bool:
+        """Captured too long ago, or so far in the future that its age is unknowable: counted and dropped."""
         max_age = self.safety.max_age_s
-        return max_age > 0 and header.capture_time > 0 and self.wall() - header.capture_time > max_age
+        if max_age <= 0 or header.capture_time <= 0:
+            return False
+        age = self.wall() - header.capture_time
+        if -max_age <= age <= max_age:
+            return False
+        kind = "stale" if age > 0 else "future"
+        self.dropped[kind] += 1
+        if now - self._drop_logged >= _DROP_LOG_S:  # once per burst: a skewed clock would log every frame
+            self._drop_logged = now
+            log.warning("dropped a message captured %.3f s %s (max %g s; clocks out of step?); dropped so far: %s",
+                        abs(age), "ago" if age > 0 else "in the future", max_age, self.dropped)
+        return True
 
     def _airborne(self) -> bool:
         return self._tele is not None and self._tele.airborne
@@ -307,7 +346,7 @@ class Arbiter:
         if not self._alive.get(FLIGHTLINK, False):
             return "flightlink absent"
         if self._tele is None or now - self._tele_time > self.safety.telemetry_stale_s:
-            return "no fresh telemetry"
+            return "vehicle state unknown: no fresh telemetry"
         if self._tele.link is not LinkState.CONNECTED:
             return f"autopilot link {self._tele.link.value}"
         return ""
@@ -338,6 +377,7 @@ class Arbiter:
     def _evaluate(self, now: float) -> None:
         """Apply telemetry, timeouts and the safety rules; then recompute the CONTROL demand."""
         s = self.safety
+        self._check_consent(now)
         self._follow_telemetry(now)
         if self._pending is not None and now - self._pending.since > s.action_repeat_s:
             self._pending = None
@@ -388,7 +428,8 @@ class Arbiter:
             self._control_note = f"hover: {why}"
             return
         assert hand is not None and hand.pose is not None
-        self._demand = self.mapper.update(hand.pose, self._hand_t, self.speed)
+        # the receiver's clock: a sender's stamp that jumps (a skewed or stepped clock) must not freeze the filter
+        self._demand = self.mapper.update(hand.pose, self._hand_time, self.speed)
         self._control_note = "flying" if not self._demand.is_zero() else "flying (neutral)"
 
     def _follow_telemetry(self, now: float) -> None:
@@ -419,6 +460,45 @@ class Arbiter:
                 self._set_phase(Phase.ARMED, "on the ground, armed")
         elif phase is not Phase.DISARMED:
             self._set_phase(Phase.DISARMED, "disarmed")
+
+    def _check_consent(self, now: float) -> None:
+        """Leave CONTROL or a take-off the moment flightlink's epoch is not the one the operator consented to
+        (its restart, a link loss or return, a mode change or disarm by someone else), or it is gone: the
+        operator's own sequence, never this core, is what flies again."""
+        tele = self._tele
+        if tele is not None and tele.control_epoch != self._seen_epoch:
+            if self._seen_epoch is not None and self.phase not in (Phase.CONTROL, Phase.TAKING_OFF):
+                self._note = f"vehicle interrupted: {tele.interruption or 'control epoch changed'}"
+                log.info("flightlink's control epoch changed: %s", tele.interruption or "no reason given")
+            self._seen_epoch = tele.control_epoch
+        phase = self.phase
+        if phase is not Phase.CONTROL and phase is not Phase.TAKING_OFF:
+            return
+        if tele is not None and tele.control_epoch != self.control_epoch:
+            why = tele.interruption or "flightlink's control epoch changed"
+        else:
+            why = self._link_refusal(now)
+            if not why:
+                return
+        if self._pending is not None and self._pending.action in (Action.ARM, Action.TAKEOFF):
+            self._pending = None  # consented to under the old epoch: flightlink would refuse it anyway
+        known = tele is not None and now - self._tele_time <= self.safety.telemetry_stale_s
+        if known and not tele.armed:
+            target = Phase.DISARMED
+        elif phase is Phase.CONTROL or self._airborne():
+            target = Phase.FLYING  # hover; the hand-lost and stale rules go on and may land
+        else:
+            target = Phase.ARMED
+        self._demand = _ZERO
+        self._set_phase(target, f"{'left CONTROL' if phase is Phase.CONTROL else 'take-off interrupted'}: {why}")
+
+    def _adopt_epoch(self, what: str) -> None:
+        """The operator's explicit act: from now on the vehicle as telemetry shows it is the one consented to."""
+        assert self._tele is not None
+        epoch = self._tele.control_epoch
+        if epoch != self.control_epoch:
+            log.info("%s: control epoch %d adopted", what, epoch)
+        self.control_epoch = self._seen_epoch = epoch
 
     def _set_phase(self, phase: Phase, why: str) -> None:
         if phase is self.phase:
@@ -477,14 +557,18 @@ class Arbiter:
             log.info("speed coefficient %d (%s)", self.speed, why)
             return
         if action is RuleAction.CONTROL:
-            if not self._airborne():
-                self._refuse("control", "not airborne")
+            refusal = self._link_refusal(now) or ("" if self._airborne() else "not airborne")
+            if refusal:
+                self._refuse("control", refusal)
                 return
+            self._adopt_epoch("control")
             self.mapper.reset()
             self._demand = _ZERO
             self._set_phase(Phase.CONTROL, f"CONTROL ({why})")
             self._control_note = "CONTROL: show five to fly"
             return
+        if action in (RuleAction.ARM, RuleAction.TAKEOFF):
+            self._adopt_epoch(action.value)
         height = (rule.height or self.takeoff_height) if action is RuleAction.TAKEOFF else 0.0
         self._issue(_DISCRETE[action], why, now, height)
         if action is RuleAction.TAKEOFF:
@@ -510,6 +594,10 @@ class Arbiter:
         log.info("%s (id %d): %s", action.value, cid, why)
 
     def _auto_land(self, now: float, why: str) -> None:
+        if now - self._refused_at.get(Action.LAND, -math.inf) < self.safety.retry_s:
+            # flightlink refused the last one (it follows the console, say): hover and say why, then try once
+            # more per cooldown, so that its answer can never drive a storm of new commands
+            return
         self._issue(Action.LAND, why, now)
         self._landing_since = now
         self._set_phase(Phase.LANDING, f"landing: {why}")
@@ -522,8 +610,44 @@ class Arbiter:
         (log.info if ok else log.warning)("outcome of %s (id %d): %s", action.value, command_id, text)
         if ok:
             return
+        self._refused_at[action] = now
         if action is Action.TAKEOFF and self.phase is Phase.TAKING_OFF:
             self._set_phase(Phase.ARMED, text)
         elif action is Action.LAND and self.phase is Phase.LANDING and self._airborne():
             self._set_phase(Phase.FLYING, text)
         self._note = text
+
+
+def _clip(text: str) -> str:
+    return text if len(text) <= _NOTE_MAX else text[: _NOTE_MAX - 1] + "…"
+
+
+class Pacer:
+    """A token bucket on the shell's publications at once: whatever the inputs do (telemetry that flaps, a flood
+    of outcomes), at most `rate_hz` of them a second on average, in bursts of `burst`. A change it holds back
+    goes out at `next_at`; the steady rate is not counted here."""
+
+    def __init__(self, rate_hz: float, burst: int = 10):
+        if rate_hz <= 0 or burst < 1:
+            raise ValueError(f"pacer needs a positive rate and burst, got {rate_hz} Hz, {burst}")
+        self.rate_hz = rate_hz
+        self.burst = burst
+        self._tokens = float(burst)
+        self._t: float | None = None
+
+    def _refill(self, now: float) -> None:
+        if self._t is not None:
+            self._tokens = min(float(self.burst), self._tokens + max(0.0, now - self._t) * self.rate_hz)
+        self._t = now
+
+    def take(self, now: float) -> bool:
+        """True: publish now. False: hold it back until `next_at(now)`."""
+        self._refill(now)
+        if self._tokens >= 1.0:
+            self._tokens -= 1.0
+            return True
+        return False
+
+    def next_at(self, now: float) -> float:
+        self._refill(now)
+        return now + max(0.0, (1.0 - self._tokens) / self.rate_hz)

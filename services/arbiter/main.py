@@ -16,7 +16,7 @@ from common.config import ConfigError, load, option
 from common.keys import Stream
 from common.service import ServiceContext, run_service
 from services.arbiter.control import ControlMapping
-from services.arbiter.core import FLIGHTLINK, PERCEPTION_SERVICES, Arbiter, SafetyRules
+from services.arbiter.core import FLIGHTLINK, PERCEPTION_SERVICES, Arbiter, Pacer, SafetyRules
 from services.arbiter.grammar import MAX_SPEED, MIN_SPEED, load_grammar
 
 NAME = "arbiter"
@@ -27,6 +27,8 @@ class ArbiterConfig:
     bus: BusConfig = option(factory=BusConfig)
     rate_hz: float = option(20.0, "minimum Command rate, Hz: one goes out at least this often, besides one at "
                                     "once whenever the output changes (flightlink treats silence as failure: >= 20)")
+    max_rate_hz: float = option(150.0, "most Commands a second sent at once on a change, on average (bursts of "
+                                       "10), whatever the inputs do; above it a change waits for its turn")
     grammar: Path | None = option(None, "gesture grammar TOML file (default: the one shipped with the arbiter)")
     takeoff_height: float = option(2.0, "take-off height when the grammar rule names none, metres")
     speed: int = option(1, "speed coefficient at start, 1..5 (the grammar's rock -> one..five changes it)")
@@ -36,6 +38,9 @@ class ArbiterConfig:
     def validate(self) -> None:
         if not 20.0 <= self.rate_hz <= 200.0:
             raise ConfigError(f"--rate-hz {self.rate_hz}: must be 20..200 (silence on the command key means failure)")
+        if not 30.0 <= self.max_rate_hz <= 1000.0:
+            raise ConfigError(f"--max-rate-hz {self.max_rate_hz}: must be 30..1000 (a 30 fps hand changes the "
+                              "demand 30 times a second)")
         if not 0.5 <= self.takeoff_height <= 100:
             raise ConfigError(f"--takeoff-height {self.takeoff_height}: must be 0.5..100 metres")
         if not MIN_SPEED <= self.speed <= MAX_SPEED:
@@ -53,16 +58,32 @@ def setup(ctx: ServiceContext) -> None:
 
     period = 1.0 / cfg.rate_hz
     last_published = [-math.inf]  # monotonic
+    pacer = Pacer(cfg.max_rate_hz)
+    held = [False]  # a change the pacer held back, due at its next token
+    held_back = [0]
+    wake = threading.Event()
+    ctx.on_stop(wake.set)
 
     def publish_locked() -> None:
+        # a fresh header (next seq, new stamps) for every publication: flightlink refuses a repeated seq
         pub.put(core.command(ctx.next_seq()))
         last_published[0] = time.monotonic()
+        held[0] = False
+
+    def changed_locked() -> None:
+        """The output changed: publish at once rather than at the next tick, within the pacer's bound."""
+        if pacer.take(time.monotonic()):
+            publish_locked()
+        elif not held[0]:
+            held[0] = True
+            held_back[0] += 1
+            wake.set()
 
     def feed(fn: Any) -> Any:
         def handler(msg: Any) -> None:
             with lock:
                 if fn(msg):
-                    publish_locked()  # the output changed: do not wait for the next tick
+                    changed_locked()
 
         return handler
 
@@ -79,7 +100,7 @@ def setup(ctx: ServiceContext) -> None:
             return
         with lock:
             if core.service_alive(service, sample.kind == zenoh.SampleKind.PUT):
-                publish_locked()
+                changed_locked()
 
     alive_sub = ctx.bus.session.liveliness().declare_subscriber(keys.all_alive, on_alive, history=True)
     ctx.on_stop(alive_sub.undeclare)
@@ -87,25 +108,29 @@ def setup(ctx: ServiceContext) -> None:
     def steady() -> None:
         # The steady rate counts every Command, whatever sent it: while hands change the demand 30 times a
         # second the tick has nothing to add, and repeating one would only write a duplicate set-point. So it
-        # fires a full period after the latest Command; the gap between two never exceeds the period.
-        while True:
+        # fires a full period after the latest Command; the gap between two never exceeds the period. A change
+        # the pacer held back goes out here as soon as it has a token.
+        while not ctx.stop.is_set():
             with lock:
                 now = time.monotonic()
-                if now >= last_published[0] + period:
+                if now >= last_published[0] + period or (held[0] and pacer.take(now)):
                     try:
                         publish_locked()
                     except Exception as e:  # a steady stream matters more than one failed put
                         ctx.counters.error(ctx.log, "command", e)
                         last_published[0] = now
+                        held[0] = False
                 due = last_published[0] + period
-            if ctx.stop.wait(max(0.0, due - time.monotonic())):
-                return
+                if held[0]:
+                    due = min(due, pacer.next_at(now))
+            wake.wait(max(0.0, due - time.monotonic()))
+            wake.clear()
 
     ctx.thread(steady, "command")
 
     def details() -> dict[str, Any]:
         with lock:
-            return core.status()
+            return {**core.status(), "held_back": held_back[0]}
 
     ctx.status_details(details)
 

@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from common.autopilot import RECOMMENDED_FAILSAFE
 from common.bus import Counters
 from common.keys import Stream
 from common.messages import Command, Telemetry
@@ -58,6 +59,9 @@ def say(text: str = "") -> None:
 SHARED = Path(os.environ.get("OMNIRACE_SHARED", Path(__file__).resolve().parents[3] / "shared"))
 DEFAULT_VIDEO = SHARED / "data" / "videos" / "samples_hand_landmarker_test_video.mp4"
 TARGET_P99_MS = 35.0
+# the pipeline's flightlink stops and the baseline's connects: the copter hears no ground station for a few
+# seconds meanwhile, which the recommended 3 s GCS failsafe would take for flightlink's death and land
+HANDOVER_FAILSAFE = {**RECOMMENDED_FAILSAFE, "FS_GCS_TIMEOUT": 30.0}
 TARGET_RATIO = 1.15
 # The bench's arbiter: no dead zone (every frame changes the demand) and timeouts long enough to switch from
 # the scripted hand to the camera without leaving CONTROL.
@@ -219,7 +223,7 @@ def pipeline(frames_dir: Path, fps: float, min_confidence: float = 0.5, say=say)
     mesh = BenchMesh()
     grammar = bench_grammar(frames_dir.parent, min_confidence)
     rig = Rig(mesh, arbiter_args=(*ARBITER_ARGS, "--grammar", str(grammar)),
-              gesture_args=("--gesture-threshold", f"{min_confidence:g}"))
+              gesture_args=("--gesture-threshold", f"{min_confidence:g}"), sim_params=HANDOVER_FAILSAFE)
     try:
         say("starting sim, flightlink, gesture, arbiter, handpose ...")
         rig.start_core()
@@ -362,8 +366,11 @@ def baseline(frames_dir: Path, fps: float, seconds: float, tap: MavlinkTap, min_
                   SafetyRules(control_timeout_s=120, stale_land_s=300, lost_land_s=300), clock=clock)
     lock = threading.Lock()  # the arbiter: the loop and flightlink's Telemetry timer both call it
 
+    last_telemetry: list[Telemetry] = []
+
     def on_telemetry(t: Telemetry) -> None:
         with lock:
+            last_telemetry[:] = [t]
             arb.on_telemetry(t)
 
     # flightlink as the pipeline's runs it: its defaults and the OMNIRACE_* environment, linked through the tap
@@ -385,6 +392,7 @@ def baseline(frames_dir: Path, fps: float, seconds: float, tap: MavlinkTap, min_
             for label in (GestureLabel.ROCK, GestureLabel.THUMBS_UP):
                 for _ in range(20):
                     offset[0] += 1 / 30
+                    arb.on_telemetry(last_telemetry[-1])  # the vehicle state stays fresh on the arbiter's clock
                     arb.on_gesture(Gesture(label=label, confidence=0.99, hand_detected=True))
             if arb.phase.name != "CONTROL":
                 raise RuntimeError(f"baseline arbiter not in CONTROL: {arb.phase.name} ({arb.note})")
@@ -400,7 +408,12 @@ def baseline(frames_dir: Path, fps: float, seconds: float, tap: MavlinkTap, min_
                 fl.publish_telemetry()
                 next_t += period
 
+        def heartbeat() -> None:  # as flightlink's, or the autopilot's GCS failsafe lands the copter
+            while not ctx.stop.wait(1.0):
+                fl.ap.send_heartbeat()
+
         loops.append(threading.Thread(target=telemetry, name="telemetry", daemon=True))
+        loops.append(threading.Thread(target=heartbeat, name="gcs-heartbeat", daemon=True))
         for t in loops:
             t.start()
         sent, models_s = _fly(images, intr, fps, seconds, arb, lock, fl, min_confidence,

@@ -16,6 +16,7 @@ from typing import Any, Protocol
 
 import zenoh
 
+from common.autopilot import sim_args
 from common.bus import MESH_SIZE, Bus, BusConfig
 from common.messages import ServiceStatus, decode
 from common.process import LocalMesh, wait_alive
@@ -56,13 +57,16 @@ class Rig:
     """The flight rig on one mesh. Use `with rig.flying() as (operator, watch):`."""
 
     def __init__(self, mesh: MeshLike, *, arbiter_args: tuple[str, ...] = (), flightlink_args: tuple[str, ...] = (),
-                 gesture_args: tuple[str, ...] = ()):
+                 gesture_args: tuple[str, ...] = (), sim_params: dict[str, float] | None = None,
+                 sim_extra: tuple[str, ...] = ()):
         self.mesh = mesh
         self.sim_port = free_port(avoid=range(mesh.cfg.port_base, mesh.cfg.port_base + MESH_SIZE))
         self.tap: MavlinkTap | None = None
         self.arbiter_args = arbiter_args
         self.flightlink_args = flightlink_args
         self.gesture_args = gesture_args
+        # the simulated copter configured as `omnirace autopilot setup` leaves a real one (or with `sim_params`)
+        self.sim_args = (*sim_args(sim_params), *sim_extra)
         self.procs: dict[str, Any] = {}
         self.session: zenoh.Session | None = None
         self.bus: Bus | None = None
@@ -75,7 +79,7 @@ class Rig:
     def start_core(self) -> None:
         """sim, flightlink (through the tap), gesture and arbiter; returns once all are alive."""
         sim = self.start("sim", "--mavlink", f"tcp:127.0.0.1:{self.sim_port}", "--position-estimate-s", "0",
-                         wait=False)
+                         *self.sim_args, wait=False)
         others = [self.start("gesture", *self.gesture_args, wait=False),
                   self.start("arbiter", *self.arbiter_args, wait=False)]
         self.mesh.wait_alive("sim", 30, sim)

@@ -17,6 +17,7 @@ import sys
 import time
 from collections.abc import Iterator
 
+from common.autopilot import sim_args
 from common.bus import Bus, BusConfig, find_free_port_base, open_session, wait_for_peers
 from common.cli import query_status
 from common.messages import (
@@ -32,7 +33,8 @@ from services.flightlink.console import Console, out
 def _processes(args: argparse.Namespace, env: dict[str, str], mavlink_port: int) -> Iterator[list[subprocess.Popen]]:
     link = f"tcp:127.0.0.1:{mavlink_port}"
     procs = [
-        subprocess.Popen([sys.executable, "-m", "services.sim", "--mavlink", link, "--position-estimate-s", "0"],
+        subprocess.Popen([sys.executable, "-m", "services.sim", "--mavlink", link, "--position-estimate-s", "0",
+                          *sim_args()],
                          env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL),
         subprocess.Popen([sys.executable, "-m", "services.flightlink", "--link", link, "--control", args.control,
                           "--land-after", "30"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL),
@@ -75,6 +77,7 @@ def run(args: argparse.Namespace) -> int:
         # the arbiter's source, as the pipeline would send it (a console would keep priority for seconds)
         client = Console(Bus(session, cfg), source=CommandSource.ARBITER)
         client.until("the autopilot link", lambda t: t.link is LinkState.CONNECTED and t.has_position, 30)
+        client.consent()  # the bench stands for the operator: it flies under flightlink's current epoch
         _do(client, Action.ARM, 1)
         _do(client, Action.TAKEOFF, 2, height=1.0)
         client.until("flying", lambda t: t.airborne, 10)

@@ -1,6 +1,9 @@
 """`omnirace command`: an operator console on the bus. Sends one Command as a ground station would, waits for
 flightlink's Outcome of it in Telemetry, prints it, and exits non-zero on refusal (1) or timeout (3).
 
+Each invocation is an operator's explicit act: it consents to flightlink's current control epoch (read from
+its Telemetry), so it works after an interruption that voids the arbiter's consent.
+
     omnirace command arm
     omnirace command takeoff --height 2
     omnirace command velocity 1 0 0 0 --for 3     # forward right down m/s, yaw rate rad/s, body frame
@@ -17,13 +20,25 @@ import threading
 import time
 from collections.abc import Callable
 
+import msgspec
+
 from common.bus import Bus, BusConfig, tool_session
 from common.config import ConfigError, add_arguments, from_namespace
 from common.keys import Stream
-from common.messages import Action, Command, CommandSource, Outcome, Setpoint, Telemetry, new_header
+from common.messages import (
+    Action,
+    Command,
+    CommandSource,
+    Outcome,
+    Setpoint,
+    Telemetry,
+    new_header,
+    new_session_id,
+)
 
 EXIT_OK, EXIT_REFUSED, EXIT_TIMEOUT = 0, 1, 3
 RATE_HZ = 20.0  # like the arbiter: silence means the sender is gone
+TELEMETRY_WAIT_S = 10.0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -58,7 +73,11 @@ def out(text: str) -> None:
 
 
 class Console:
-    """Publishes Command as one source (the operator console by default) and follows Telemetry."""
+    """Publishes Command as one source (the operator console by default) and follows Telemetry.
+
+    One session per Console; every publication has a fresh header with a rising seq (flightlink drops a
+    repeated or stale one). Its Commands carry the control epoch last consented to with `consent`.
+    """
 
     def __init__(self, bus: Bus, source: CommandSource = CommandSource.CONSOLE):
         self.bus = bus
@@ -67,8 +86,10 @@ class Console:
         self.telemetry: Telemetry | None = None
         self.got_telemetry = threading.Event()
         self.changed = threading.Condition()
-        bus.subscribe(Stream.TELEMETRY, self._on_telemetry)
         self.seq = 0
+        self.session = new_session_id()
+        self.epoch = 0  # none consented to yet: only hover, land, disarm and zero set-points work
+        bus.subscribe(Stream.TELEMETRY, self._on_telemetry)
 
     def _on_telemetry(self, t: Telemetry) -> None:
         with self.changed:
@@ -78,8 +99,20 @@ class Console:
 
     def command(self, action: Action, command_id: int, **fields: object) -> Command:
         self.seq += 1
-        return Command(header=new_header(self.source.value, self.seq), source=self.source, action=action,
-                       command_id=command_id, **fields)
+        return Command(header=new_header(self.source.value, self.seq), source=self.source, session=self.session,
+                       control_epoch=self.epoch, action=action, command_id=command_id, **fields)
+
+    def fresh(self, cmd: Command) -> Command:
+        """The same Command published again: a new header (seq, stamps), the same command_id."""
+        self.seq += 1
+        return msgspec.structs.replace(cmd, header=new_header(self.source.value, self.seq))
+
+    def consent(self) -> int:
+        """The operator's explicit act: adopt flightlink's current control epoch (from the latest Telemetry)."""
+        with self.changed:
+            if self.telemetry is not None:
+                self.epoch = self.telemetry.control_epoch
+            return self.epoch
 
     def until(self, what: str, pred: Callable[[Telemetry], bool], timeout: float) -> Telemetry:
         """Wait until the latest Telemetry satisfies `pred`; TimeoutError saying what did not happen."""
@@ -105,7 +138,7 @@ class Console:
         """Repeat the command at RATE_HZ (it runs once: same command_id) until its outcome is published."""
         next_t = time.monotonic()
         while time.monotonic() < deadline:
-            self.pub.put(cmd)
+            self.pub.put(self.fresh(cmd))
             next_t += 1.0 / RATE_HZ
             with self.changed:
                 while time.monotonic() < next_t:
@@ -143,10 +176,12 @@ def main(argv: list[str] | None = None) -> int:
     deadline = time.monotonic() + ns.timeout
     with tool_session(bus_cfg) as session:
         console = Console(Bus(session, bus_cfg))
-        if not console.got_telemetry.wait(max(0.0, min(ns.timeout, 10.0))):
-            out(f"timeout: no telemetry from flightlink on {bus_cfg.keys.stream(Stream.TELEMETRY)} "
-                "(is flightlink running on this vehicle id and mesh?)")
+        wait = max(0.0, min(ns.timeout, TELEMETRY_WAIT_S))
+        if not console.got_telemetry.wait(wait):
+            out(f"timeout: no telemetry from flightlink within {wait:g} s on "
+                f"{bus_cfg.keys.stream(Stream.TELEMETRY)} (is flightlink running on this vehicle id and mesh?)")
             return EXIT_TIMEOUT
+        console.consent()
         if ns.what == "velocity":
             sp = Setpoint(forward=ns.forward, right=ns.right, down=ns.down, yaw_rate=ns.yaw_rate)
             console.stream_setpoint(sp, ns.duration)

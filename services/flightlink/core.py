@@ -9,13 +9,15 @@ from __future__ import annotations
 
 import enum
 import math
+import secrets
 import statistics
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Protocol
+from typing import Any, Protocol
 
+from common.autopilot import DEFAULT_MAX_ALTITUDE
 from common.messages import Action, Command, CommandSource, LinkState, Outcome, Setpoint
 
 # Modes in which the pilot's sticks (RC override) fly the copter, and modes that hold position by themselves.
@@ -27,6 +29,7 @@ LOITER = "LOITER"
 LAND = "LAND"
 # a console source wins over these
 SOURCE_PRIORITY = {CommandSource.CONSOLE: 2, CommandSource.ARBITER: 1}
+GRAVITY = 9.80665  # m/s/s: a lean angle a accelerates the vehicle at GRAVITY * tan(a)
 
 
 class ControlOutput(enum.StrEnum):
@@ -60,7 +63,7 @@ class Limits:
     vertical: float = 1.0  # m/s, up or down
     yaw_rate: float = 1.0  # rad/s
     angle: float = math.radians(20.0)  # attitude output: max lean
-    max_height: float = 30.0  # take-off height, m
+    max_height: float = DEFAULT_MAX_ALTITUDE  # take-off height, m: the ceiling
 
 
 def clamp(v: float, lim: float) -> float:
@@ -108,6 +111,18 @@ def setpoint_to_rc(sp: Setpoint, m: RcMap = RcMap()) -> tuple[int, int, int, int
     return roll, pitch, throttle, yaw
 
 
+def ned_to_body(north: float, east: float, yaw: float) -> tuple[float, float]:
+    """A horizontal NED vector as (forward, right) for a vehicle heading `yaw`."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return c * north + s * east, -s * north + c * east
+
+
+def body_to_ned(forward: float, right: float, yaw: float) -> tuple[float, float]:
+    """(north, east) of a body-frame horizontal vector for a vehicle heading `yaw`."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return c * forward - s * right, s * forward + c * right
+
+
 @dataclass(frozen=True)
 class AttitudeDemand:
     roll: float
@@ -123,15 +138,38 @@ class AttitudeDemand:
                 cr * cp * sy - sr * sp * cy]
 
 
-def setpoint_to_attitude(sp: Setpoint, yaw_now: float, lim: Limits, angle_per_mps: float = math.radians(8.0),
-                         climb_full: float = 2.5, yaw_lead_s: float = 0.5) -> AttitudeDemand:
-    """Lean proportional to the demanded speed; thrust as a climb demand (0.5 holds, 1 climbs at `climb_full`,
-    ArduCopter's PILOT_SPEED_UP); the yaw target led by the demanded rate."""
+@dataclass(frozen=True)
+class AttitudeGains:
+    """The attitude output's speed loop. A lean angle only sets an acceleration, so an open-loop lean keeps
+    accelerating until drag balances it (2.65 m/s on a 1 m/s demand on a real SITL): the lean is made from the
+    measured speed's error instead, which also brakes to a standstill on a zero demand."""
+
+    speed_gain: float = 1.5  # 1/s: acceleration demanded per m/s of speed error (critically damped here)
+    # 1/s: acceleration per m/s demanded, against drag. Small on purpose: on a vehicle with less drag than
+    # this, the speed settles at (1 + drag_ff / speed_gain) times the demand
+    drag_ff: float = 0.15
+    climb_full: float = 2.5  # m/s at thrust 1: ArduCopter reads thrust as a climb demand (PILOT_SPEED_UP)
+    yaw_lead_s: float = 0.5
+
+
+def setpoint_to_attitude(sp: Setpoint, yaw_now: float, lim: Limits, velocity_ned: Sequence[float],
+                         gains: AttitudeGains = AttitudeGains()) -> AttitudeDemand:
+    """Lean toward the demanded body-frame velocity from the measured one (`velocity_ned` and the heading
+    `yaw_now`): the demand within the speed limit, the lean within the lean limit, its direction kept. Thrust
+    is the climb demand (0.5 holds; ArduCopter closes that loop on its own climb rate), the yaw target is led
+    by the demanded rate."""
+    sp = clamp_setpoint(sp, lim)
+    v_f, v_r = ned_to_body(velocity_ned[0], velocity_ned[1], yaw_now)
+    a_f = gains.speed_gain * (sp.forward - v_f) + gains.drag_ff * sp.forward
+    a_r = gains.speed_gain * (sp.right - v_r) + gains.drag_ff * sp.right
+    a, a_max = math.hypot(a_f, a_r), GRAVITY * math.tan(lim.angle)
+    if a > a_max:
+        a_f, a_r = a_f * a_max / a, a_r * a_max / a
     return AttitudeDemand(
-        roll=clamp(sp.right * angle_per_mps, lim.angle),
-        pitch=clamp(-sp.forward * angle_per_mps, lim.angle),
-        yaw=yaw_now + sp.yaw_rate * yaw_lead_s,
-        thrust=max(0.0, min(1.0, 0.5 - sp.down / (2 * climb_full))),
+        roll=math.atan2(a_r, GRAVITY),
+        pitch=-math.atan2(a_f, GRAVITY),  # nose down accelerates forward
+        yaw=yaw_now + sp.yaw_rate * gains.yaw_lead_s,
+        thrust=max(0.0, min(1.0, 0.5 - sp.down / (2 * gains.climb_full))),
     )
 
 
@@ -145,6 +183,36 @@ class Silence(enum.StrEnum):
     LAND = "land"
 
 
+class Refusal(enum.StrEnum):
+    """Why a Command was dropped before it could steer anything."""
+
+    NO_SESSION = "no_session"  # session 0: a sender that cannot be told from a replay of another
+    SUPERSEDED = "superseded"  # an older session of a source that has since restarted
+    NOT_NEWER = "not_newer"  # header.seq not above the last one of its session: repeated, reordered, replayed
+    STALE = "stale"  # published longer ago than the command age limit (a backlog, a replay)
+    FUTURE = "future"  # dated ahead of our clock by more than the clocks may disagree
+
+
+# Actions that would make the vehicle move on the operator's behalf: they need the operator's consent under
+# the current control epoch. HOVER, LAND and DISARM make it safer and always run.
+CONSENT_ACTIONS = frozenset({Action.ARM, Action.TAKEOFF, Action.SET_MODE})
+SESSIONS_KEPT = 64  # retired sessions remembered per source
+FUTURE_SKEW_S = 0.25  # how far ahead of ours a sender's clock may run (the shell passes the bus's tolerance)
+
+
+def new_epoch() -> int:
+    return secrets.randbits(62) | 1
+
+
+def needs_consent(cmd: Command) -> bool:
+    return cmd.action in CONSENT_ACTIONS and not (cmd.action is Action.SET_MODE and cmd.mode.strip().upper() == LAND)
+
+
+def published_at(cmd: Command) -> float:
+    """When the Command was published: the latest stage stamp in its header (wall clock)."""
+    return max(cmd.header.stamps.values(), default=cmd.header.capture_time)
+
+
 @dataclass
 class _SourceState:
     last_seen: float
@@ -155,28 +223,43 @@ class _SourceState:
 @dataclass
 class GateDecision:
     execute: Command | None = None  # a discrete action to run now (first sight of its command_id)
-    ignored: str = ""  # why a discrete action was not run (another source is followed)
+    ignored: str = ""  # why a discrete action was not run (another source is followed, no consent)
+    refused: Refusal | None = None  # the whole Command was dropped: it refreshes nothing
 
 
 class Gate:
-    """Follows one command source at a time and applies the silence rules.
+    """Follows one command source at a time and applies the freshness, consent and silence rules.
 
     A console's command always takes over, and the console keeps priority for `console_hold_s` after its last
     message: an operator's hover or land wins over the arbiter. Otherwise the freshest source is followed.
-    Each discrete action runs once per (source, command_id), however often it is repeated.
+    Each discrete action runs once per (source, session, command_id), however often it is repeated.
+
+    A Command counts only if it is fresh (published within `max_age_s` of our wall clock, not in its future),
+    new (seq above the last of its session) and from the newest session of its source. Its set-point flies
+    only under the current control epoch, which `interrupt` changes: after an interruption nothing resumes
+    until the operator consents again.
     """
 
     def __init__(self, hover_after_s: float = 0.3, land_after_s: float = 5.0, console_hold_s: float = 3.0,
-                 limits: Limits | None = None):
+                 limits: Limits | None = None, *, max_age_s: float = 0.25, future_skew_s: float = FUTURE_SKEW_S,
+                 start: float = 0.0, epoch: Callable[[], int] = new_epoch):
         self.hover_after_s = hover_after_s
         self.land_after_s = land_after_s
         self.console_hold_s = console_hold_s
         self.limits = limits or Limits()
+        self.max_age_s = max_age_s
+        self.future_skew_s = future_skew_s
+        self.started = start  # the silence clock runs from here until a first Command
         self.sources: dict[CommandSource, _SourceState] = {}
-        self._seen: dict[CommandSource, deque[int]] = {}
+        self._seen: dict[CommandSource, deque[tuple[int, int]]] = {}
+        self._retired: dict[CommandSource, deque[int]] = {}
         self.following: CommandSource | None = None
         self.silence = Silence.NONE
         self._land_sent = False
+        self._new_epoch = epoch
+        self.epoch = epoch()
+        self.interruption = "flightlink started"
+        self.refused: dict[Refusal, int] = dict.fromkeys(Refusal, 0)
 
     def _follow(self, now: float) -> CommandSource | None:
         console = self.sources.get(CommandSource.CONSOLE)
@@ -185,19 +268,55 @@ class Gate:
         fresh = [(s.last_seen, SOURCE_PRIORITY[src], src) for src, s in self.sources.items()]
         return max(fresh)[2] if fresh else None
 
-    def on_command(self, cmd: Command, now: float) -> GateDecision:
+    def admit(self, cmd: Command, wall: float) -> Refusal | None:
+        """Why this Command must be dropped, or None. Cheap: it runs for every Command."""
+        if cmd.session == 0:
+            return Refusal.NO_SESSION
+        retired = self._retired.get(cmd.source)
+        if retired is not None and cmd.session in retired:
+            return Refusal.SUPERSEDED
+        sent = published_at(cmd)
+        if sent - wall > self.future_skew_s:
+            return Refusal.FUTURE
+        if wall - sent > self.max_age_s:
+            return Refusal.STALE
+        state = self.sources.get(cmd.source)
+        if state is not None and state.command.session == cmd.session and cmd.header.seq <= state.command.header.seq:
+            return Refusal.NOT_NEWER
+        return None
+
+    def on_command(self, cmd: Command, now: float, wall: float) -> GateDecision:
+        """`now` on the monotonic clock, `wall` on the wall clock the headers use."""
+        refusal = self.admit(cmd, wall)
+        if refusal is not None:
+            self.refused[refusal] += 1
+            return GateDecision(refused=refusal)
+        previous = self.sources.get(cmd.source)
+        if previous is not None and previous.command.session != cmd.session:
+            self._retired.setdefault(cmd.source, deque(maxlen=SESSIONS_KEPT)).append(previous.command.session)
         self.sources[cmd.source] = _SourceState(now, cmd)
         self.following = self._follow(now)
         self._land_sent = False
         if cmd.action is Action.NONE:
             return GateDecision()
         seen = self._seen.setdefault(cmd.source, deque(maxlen=64))
-        if cmd.command_id in seen:
+        key = (cmd.session, cmd.command_id)
+        if key in seen:
             return GateDecision()
-        seen.append(cmd.command_id)
+        seen.append(key)
         if cmd.source is not self.following:
             return GateDecision(ignored=f"{cmd.action.value} ignored: following {self.following.value if self.following else 'none'}")
+        if needs_consent(cmd) and cmd.control_epoch != self.epoch:
+            return GateDecision(ignored=f"{cmd.action.value} refused: interrupted: {self.interruption}; re-enter CONTROL")
         return GateDecision(execute=cmd)
+
+    def interrupt(self, why: str) -> int:
+        """A new control epoch: every sender's consent is void until the operator gives it again."""
+        old = self.epoch
+        while self.epoch == old:
+            self.epoch = self._new_epoch()
+        self.interruption = why
+        return self.epoch
 
     def source_gone(self, source: CommandSource) -> bool:
         """The source's process is gone (kill -9 shows in milliseconds): hover now rather than after
@@ -209,33 +328,77 @@ class Gate:
         return self.following is source
 
     def last_command_age(self, now: float) -> float:
+        """Since the followed source's last Command; since our start before any."""
         if self.following is None or self.following not in self.sources:
-            return math.inf
+            return now - self.started
         return now - self.sources[self.following].last_seen
 
     def setpoint(self, now: float) -> Setpoint:
-        """The continuous demand now: the followed source's set-point while fresh, else zero (hover)."""
+        """The continuous demand now: the followed source's set-point while fresh and consented, else zero."""
         self.following = self._follow(now)
         age = self.last_command_age(now)
         if age > self.hover_after_s or self.following is None:
             return Setpoint()
-        if self.sources[self.following].gone:
+        state = self.sources[self.following]
+        cmd = state.command
+        if state.gone or cmd.control_epoch != self.epoch:
             return Setpoint()
-        cmd = self.sources[self.following].command
         if cmd.action in (Action.HOVER, Action.LAND, Action.TAKEOFF, Action.ARM, Action.DISARM, Action.SET_MODE):
             return Setpoint()
         return clamp_setpoint(cmd.setpoint, self.limits)
 
-    def check_silence(self, now: float, airborne: bool) -> Silence:
+    def check_silence(self, now: float, airborne: bool, pilot_has_it: bool = False) -> Silence:
         """HOVER while no command came for `hover_after_s`; LAND once (at that moment only) when the silence
-        reaches `land_after_s` while airborne. A new command re-arms the LAND rule."""
+        reaches `land_after_s` while airborne, unless someone else has taken the vehicle (`pilot_has_it`: a
+        mode flightlink did not set), who is not to be fought. A new command re-arms the LAND rule."""
         age = self.last_command_age(now)
-        if age > self.land_after_s and airborne and not self._land_sent:
+        if age > self.land_after_s and airborne and not pilot_has_it and not self._land_sent:
             self._land_sent = True
             self.silence = Silence.LAND
         else:
             self.silence = Silence.HOVER if age > self.hover_after_s else Silence.NONE
         return self.silence
+
+
+class BurstLog:
+    """Says when to log a repeated event: its first occurrence, then again only after `quiet_s` without one
+    (with how many were not logged), so that a storm of bad Commands is a line, not a flood."""
+
+    def __init__(self, quiet_s: float = 5.0):
+        self.quiet_s = quiet_s
+        self._last: dict[str, float] = {}
+        self._unlogged: dict[str, int] = {}
+
+    def note(self, key: str, now: float) -> int | None:
+        """None: stay quiet; else log now, mentioning the returned count of occurrences not logged."""
+        last = self._last.get(key)
+        self._last[key] = now
+        if last is not None and now - last < self.quiet_s:
+            self._unlogged[key] = self._unlogged.get(key, 0) + 1
+            return None
+        return self._unlogged.pop(key, 0)
+
+
+class RateCap:
+    """At most one write per `1 / max_hz`: a demand that comes sooner waits for the next allowed instant
+    (the newest one then goes out), so a command storm cannot flood a radio link."""
+
+    def __init__(self, max_hz: float):
+        self.interval = 1.0 / max_hz
+        self.last = -math.inf
+        self.pending = False  # a demand is waiting for the next allowed instant
+
+    def next_at(self) -> float:
+        return self.last + self.interval
+
+    def take(self, now: float) -> bool:
+        """True and the slot is taken if a write may go out now; else the demand is left pending."""
+        if now < self.last + self.interval:
+            self.pending = True
+            return False
+        self.last = now
+        self.pending = False
+        return True
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -255,6 +418,7 @@ class VehicleState:
     position_ned: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     velocity_ned: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     attitude: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    home_ned: tuple[float, float, float] | None = None  # where it armed (envelope.track_home), None disarmed
     battery_voltage: float = 0.0
     battery_remaining: int = -1
     last_heartbeat: float = -math.inf  # monotonic
@@ -297,6 +461,115 @@ def link_state(state: VehicleState, now: float, timeout_s: float) -> LinkState:
     if state.last_landed_state < state.connected_at and now - state.connected_at < STATE_GRACE_S:
         return LinkState.CONNECTING
     return LinkState.CONNECTED
+
+
+MODE_GRACE_S = 6.0  # a mode flightlink asked for counts as its own if it shows within this (ACK retries included)
+
+
+def _clock_text(wall: float) -> str:
+    return time.strftime("%H:%M:%S UTC", time.gmtime(wall))
+
+
+class Authority:
+    """Who has the vehicle: watches its state for interruptions flightlink did not cause.
+
+    An interruption is the link lost, the link back after a loss, a mode change flightlink did not ask for
+    (the RC pilot, another ground station, an autopilot failsafe), or a disarm it did not ask for (ArduPilot's
+    auto-disarm after landing included). `observe` returns its description; the caller starts a new control
+    epoch with it. A mode another set stays `foreign_mode` until the operator acts through flightlink again:
+    meanwhile flightlink must not fight it (no set-point, no mode change back, no silence LAND).
+    """
+
+    def __init__(self, grace_s: float = MODE_GRACE_S):
+        self.grace_s = grace_s
+        self.foreign_mode = ""
+        self._link: LinkState | None = None
+        self._lost = False
+        self._mode: int | None = None  # the last mode number seen while connected
+        self._armed: bool | None = None
+        self._asked_modes: dict[int, float] = {}  # mode number -> asked until
+        self._disarm_until = -math.inf
+
+    def asked_mode(self, number: int, now: float) -> None:
+        self._asked_modes[number] = now + self.grace_s
+
+    def asked_disarm(self, now: float) -> None:
+        self._disarm_until = now + self.grace_s
+
+    def take_back(self) -> None:
+        """The operator acted through flightlink (armed, took off, set a mode, landed): the vehicle is ours."""
+        self.foreign_mode = ""
+
+    def observe(self, s: VehicleState, now: float, wall: float) -> str:
+        """The interruption this state shows, "" if none."""
+        link, was = s.link, self._link
+        self._link = link
+        if link is LinkState.LOST:
+            if was is not LinkState.LOST and was is not None:
+                self._lost = True
+                return f"link lost at {_clock_text(wall)}"
+            return ""
+        if link is not LinkState.CONNECTED:
+            return ""
+        if self._mode is None:
+            self._mode, self._armed = s.mode_number, s.armed
+            return ""
+        if self._lost:
+            self._lost = False
+            why = f"link back at {_clock_text(wall)}"
+            if s.mode_number != self._mode:  # changed while we could not see it
+                self.foreign_mode = s.mode
+                why += f", in mode {s.mode} set by another"
+            self._mode, self._armed = s.mode_number, s.armed
+            return why
+        why = []
+        if s.mode_number != self._mode:
+            self._mode = s.mode_number
+            if self._asked_modes.pop(s.mode_number, -math.inf) >= now:
+                self.foreign_mode = ""
+            else:
+                self.foreign_mode = s.mode
+                why.append(f"mode {s.mode} set by another (RC pilot, ground station or failsafe) at {_clock_text(wall)}")
+        if self._armed and not s.armed:
+            if self._disarm_until < now:
+                why.append(f"disarmed by the autopilot at {_clock_text(wall)}")
+            self._disarm_until = -math.inf
+        self._armed = s.armed
+        return "; ".join(why)
+
+
+class Requesting:
+    """An `Autopilot` that tells the `Authority` which mode and disarm flightlink itself asks for, before
+    asking (the heartbeat showing it may come back before `send_command` returns)."""
+
+    def __init__(self, ap: Autopilot, authority: Authority, clock: Callable[[], float], lock: Any):
+        self.ap = ap
+        self.authority = authority
+        self.clock = clock
+        self.lock = lock
+
+    def send_command(self, cmd: Cmd, params: tuple[float, ...]) -> float:
+        with self.lock:
+            if cmd is Cmd.SET_MODE:
+                self.authority.asked_mode(int(params[1]), self.clock())
+            elif cmd is Cmd.ARM_DISARM and not params[0]:
+                self.authority.asked_disarm(self.clock())
+        return self.ap.send_command(cmd, params)
+
+    def mode_number(self, name: str) -> int | None:
+        return self.ap.mode_number(name)
+
+    def wait_ack(self, cmd: Cmd, sent_at: float, timeout: float) -> Ack | None:
+        return self.ap.wait_ack(cmd, sent_at, timeout)
+
+    def wait_until(self, predicate: Callable[[VehicleState], bool], timeout: float) -> bool:
+        return self.ap.wait_until(predicate, timeout)
+
+    def snapshot(self) -> VehicleState:
+        return self.ap.snapshot()
+
+    def __getattr__(self, name: str) -> Any:  # the set-point writes the procedures' callers use (send_rc)
+        return getattr(self.ap, name)
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -21,6 +21,8 @@ from pymavlink import mavutil
 
 from common.messages import LinkState
 from services.flightlink.core import Ack, Cmd, VehicleState, link_state
+from services.flightlink.envelope import track_home
+from services.flightlink.safety import confirmed
 from services.sim.link import signing_secret
 
 mavlink = mavutil.mavlink
@@ -42,6 +44,24 @@ STREAMS_HZ = {
     mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 2.0,
 }
 POSITION_FRESH_S = 2.0
+# ArduPilot answers a PARAM_REQUEST_READ in 0.03-0.1 s and echoes a PARAM_SET in 1-6 ms (SOURCES.md, 7-11)
+PARAM_TIMEOUT_S = 0.5
+PARAM_RETRIES = 1
+# reconnects after a failed attempt: quick at first (a SITL restarting), then at most one a second (an endpoint that
+# accepts and closes at once must not become a busy loop)
+BACKOFF_S = (0.1, 0.25, 0.5, 1.0)
+
+
+def backoff_s(failures: int) -> float:
+    """The wait before the next connection attempt after `failures` failed ones in a row (0: none)."""
+    if failures <= 0:
+        return 0.0
+    return BACKOFF_S[min(failures, len(BACKOFF_S)) - 1]
+
+
+def _param_name(raw: Any) -> str:
+    text = raw if isinstance(raw, str) else bytes(raw).decode(errors="replace")
+    return text.rstrip("\x00")
 
 
 def split_link(link: str) -> tuple[str, dict[str, Any]]:
@@ -61,7 +81,8 @@ class MavlinkAutopilot:
 
     def __init__(self, link: str, *, source_system: int = 255, source_component: int = mavlink.MAV_COMP_ID_MISSIONPLANNER,
                  target_system: int = 0, link_timeout_s: float = 3.0, signing_key: str = "",
-                 forward: str = "", on_connected: Callable[[], None] | None = None):
+                 forward: str = "", on_connected: Callable[[], None] | None = None,
+                 watch_params: tuple[str, ...] = ()):
         self.link = link
         self.source_system = source_system
         self.source_component = source_component
@@ -81,7 +102,15 @@ class MavlinkAutopilot:
         self._thread: threading.Thread | None = None
         self.counters = {"connects": 0, "received": 0, "sent": 0, "ignored_other_system": 0, "bad": 0,
                          "forwarded": 0}
-        self._open_failures = 0
+        self._failures = 0  # connection attempts in a row that ended without an autopilot heartbeat
+        self._failure_logged = ""  # the failure last logged: the same one again is not repeated
+        self._session_heard = False  # the current session has heard an autopilot heartbeat
+        # parameters: the last PARAM_VALUE heard per name (ArduPilot broadcasts one when a parameter changes)
+        self.params: dict[str, float] = {}
+        self._param_types: dict[str, int] = {}
+        self._param_heard: dict[str, float] = {}
+        self.watch_params = watch_params  # read at every connect
+        self.params_ready = threading.Event()  # the connect's read of watch_params is done
         self.on_write: Callable[[str], None] | None = None  # called after each set-point write (for metrics)
 
     # --- connection
@@ -104,12 +133,8 @@ class MavlinkAutopilot:
             conn = mavutil.mavlink_connection(device, source_system=self.source_system,
                                               source_component=self.source_component, use_native=False, **kwargs)
         except Exception as e:
-            self._open_failures += 1
-            if self._open_failures in (1, 10) or self._open_failures % 120 == 0:
-                log.warning("cannot open %s (%d tries so far, retrying every 0.5 s): %s", self.link,
-                            self._open_failures, e)
+            self._failed(f"cannot open {self.link}: {e}")
             return False
-        self._open_failures = 0
         if self.link.startswith("tcp:"):
             # make a closed TCP session an exception here instead of pymavlink's print-and-spin
             def dropped() -> None:
@@ -122,7 +147,8 @@ class MavlinkAutopilot:
         conn.mav.robust_parsing = True
         self.conn = conn
         self.counters["connects"] += 1
-        log.info("opened %s", self.link)
+        self._session_heard = False
+        (log.debug if self._failures else log.info)("opened %s", self.link)
         if self.forward_spec and self.forward is None:
             try:
                 self.forward = mavutil.mavlink_connection(self.forward_spec, source_system=self.source_system,
@@ -137,16 +163,31 @@ class MavlinkAutopilot:
             with contextlib.suppress(Exception):
                 conn.close()
 
+    def _failed(self, what: str) -> None:
+        """One more attempt without an autopilot: logged when it differs from the last one logged."""
+        self._failures += 1
+        if what != self._failure_logged:
+            log.warning("%s (retrying, at most once every %g s)", what, BACKOFF_S[-1])
+            self._failure_logged = what
+        else:
+            log.debug("%s (attempt %d)", what, self._failures)
+
     def _run(self) -> None:
         while not self._stop.is_set():
             self._update_link(time.monotonic())
-            if self.conn is None and not self._open():
-                self._stop.wait(0.5)
-                continue
+            if self.conn is None:
+                if self._stop.wait(backoff_s(self._failures)):
+                    break
+                if not self._open():
+                    continue
             try:
                 msg = self.conn.recv_match(blocking=True, timeout=0.1)
             except Exception as e:  # the link dropped (EOF, reset, serial unplugged)
-                log.warning("link error on %s: %s", self.link, e)
+                if self._session_heard:
+                    log.warning("link error on %s: %s", self.link, e)
+                    self._failure_logged = ""
+                else:
+                    self._failed(f"{self.link} closed before any autopilot heartbeat: {e}")
                 self._close_conn()
                 continue
             if msg is not None:
@@ -200,7 +241,15 @@ class MavlinkAutopilot:
             if kind == "HEARTBEAT":
                 if m.get_srcComponent() != mavlink.MAV_COMP_ID_AUTOPILOT1:
                     return
-                first = s.last_heartbeat == -math.inf or now - s.last_heartbeat > self.link_timeout_s
+                # a new session (a TCP reconnect) may be another autopilot or a restarted one, however quick
+                first = not self._session_heard or s.last_heartbeat == -math.inf \
+                    or now - s.last_heartbeat > self.link_timeout_s
+                if not self._session_heard:
+                    self._session_heard = True
+                    self._failures = 0
+                    if self._failure_logged:
+                        log.info("autopilot heard on %s again", self.link)
+                    self._failure_logged = ""
                 s.last_heartbeat = now
                 s.system_id = src
                 s.armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
@@ -210,6 +259,7 @@ class MavlinkAutopilot:
                     s.connected_at = now
                 s.link = link_state(s, now, self.link_timeout_s)
                 if first:
+                    self.params_ready.clear()
                     threading.Thread(target=self._on_first_heartbeat, daemon=True).start()
             elif kind == "LOCAL_POSITION_NED":
                 s.position_ned = [m.x, m.y, m.z]
@@ -237,6 +287,14 @@ class MavlinkAutopilot:
                 s.status_text = text
                 s.texts.append((now, text))
                 log.info("autopilot: %s", text)
+            elif kind == "PARAM_VALUE":
+                name = _param_name(m.param_id)
+                old = self.params.get(name)
+                if name in self.watch_params and old is not None and old != m.param_value:
+                    log.warning("autopilot parameter %s changed: %g -> %g", name, old, m.param_value)
+                self.params[name] = float(m.param_value)
+                self._param_types[name] = m.param_type
+                self._param_heard[name] = now
             elif kind == "COMMAND_ACK":
                 if m.target_system not in (0, self.source_system):
                     return
@@ -246,6 +304,7 @@ class MavlinkAutopilot:
                     self._acks[cmd] = (now, ack)
             if now - s.last_position > POSITION_FRESH_S and kind == "LOCAL_POSITION_NED":
                 s.has_position = False
+            track_home(s)
             self._cond.notify_all()
 
     def _on_first_heartbeat(self) -> None:
@@ -254,6 +313,69 @@ class MavlinkAutopilot:
             self.send_command_number(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / hz, 0, 0, 0, 0, 0))
         if self.on_connected is not None:
             self.on_connected()
+        if self.watch_params:
+            with self._cond:
+                for name in self.watch_params:  # a new link may be another autopilot, or one restarted
+                    self.params.pop(name, None)
+            got = self.read_params(self.watch_params)
+            log.info("autopilot parameters: %s",
+                     " ".join(f"{n}={'?' if v is None else f'{v:g}'}" for n, v in got.items()))
+        self.params_ready.set()
+
+    # --- parameters
+    def _wait_param(self, name: str, sent_at: float, deadline: float, want: float | None = None) -> float | None:
+        """The value of the first PARAM_VALUE of `name` heard after `sent_at` (equal to `want` if given)."""
+        with self._cond:
+            while True:
+                if self._param_heard.get(name, -math.inf) >= sent_at:
+                    value = self.params[name]
+                    if want is None or confirmed(want, value):
+                        return value
+                left = deadline - time.monotonic()
+                if left <= 0 or self._stop.is_set():
+                    return self.params[name] if self._param_heard.get(name, -math.inf) >= sent_at else None
+                self._cond.wait(left)
+
+    def read_params(self, names: tuple[str, ...], timeout: float = PARAM_TIMEOUT_S,
+                    retries: int = PARAM_RETRIES) -> dict[str, float | None]:
+        """Read parameters by name (all requested at once; the unanswered asked again); None = no answer."""
+        got: dict[str, float | None] = dict.fromkeys(names)
+        for _ in range(1 + retries):
+            missing = [n for n in names if got[n] is None]
+            if not missing:
+                break
+            sent = time.monotonic()
+            for name in missing:
+                self._write(lambda mav, n=name: mav.param_request_read_send(
+                    self.target(), mavlink.MAV_COMP_ID_AUTOPILOT1, n.encode(), -1))
+            deadline = sent + timeout
+            for name in missing:
+                got[name] = self._wait_param(name, sent, deadline)
+        return got
+
+    def read_param(self, name: str, timeout: float = PARAM_TIMEOUT_S, retries: int = PARAM_RETRIES) -> float | None:
+        return self.read_params((name,), timeout, retries)[name]
+
+    def write_param(self, name: str, value: float, timeout: float = PARAM_TIMEOUT_S,
+                    retries: int = PARAM_RETRIES) -> float | None:
+        """PARAM_SET, then the autopilot's PARAM_VALUE echo: the value it now holds (compare it with `value`:
+        an out-of-range value comes back changed or unchanged), None if nothing came back. Sent again only
+        when no echo came: a different value is the autopilot's answer."""
+        kind = self._param_types.get(name, mavlink.MAV_PARAM_TYPE_REAL32)
+        echoed: float | None = None
+        for _ in range(1 + retries):
+            sent = time.monotonic()
+            self._write(lambda mav: mav.param_set_send(self.target(), mavlink.MAV_COMP_ID_AUTOPILOT1, name.encode(),
+                                                       value, kind))
+            echoed = self._wait_param(name, sent, sent + timeout, want=value)
+            if echoed is not None:
+                break
+        return echoed
+
+    def watched_params(self) -> dict[str, float | None]:
+        """The watched parameters as last heard (None: not answered since this link came up)."""
+        with self._lock:
+            return {name: self.params.get(name) for name in self.watch_params}
 
     # --- send
     def _write(self, fn: Callable[[Any], None], what: str = "") -> bool:

@@ -15,7 +15,7 @@ import numpy as np
 from common.bus import BusConfig, Publisher
 from common.config import ConfigError, load, option
 from common.keys import Stream
-from common.messages import ColorFormat, Frame, Hand
+from common.messages import MAX_IMAGE_SIDE, ColorFormat, Frame, Hand
 from common.service import ServiceContext, StartupError, run_service
 from services.handpose.core import (
     DEFAULT_PALM_LENGTH_M,
@@ -26,6 +26,7 @@ from services.handpose.core import (
     metric_landmarks,
     select_operator,
 )
+from services.handpose.jpeg import check_jpeg
 from services.handpose.landmarker import Landmarker
 from services.handpose.litert import LiteRTLandmarker
 from services.handpose.models import resolve_model_path
@@ -51,6 +52,8 @@ class HandposeConfig:
     min_presence_confidence: float = option(0.5, "MediaPipe hand presence threshold")
     min_tracking_confidence: float = option(0.5, "MediaPipe tracking threshold (below it the detector runs again)")
     video_mode: bool = option(True, "track between frames (MediaPipe VIDEO mode); --no-video-mode detects every frame")
+    max_jpeg_pixels: int = option(4096 * 4096, "largest JPEG frame (width x height) decoded; a larger one, or one "
+                                               "whose header disagrees with the frame's size, is rejected unread")
 
     def validate(self) -> None:
         if not 1 <= self.num_hands <= 4:
@@ -65,13 +68,20 @@ class HandposeConfig:
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ConfigError(f"--{name.replace('_', '-')} {v} must be between 0 and 1")
+        if not 1 <= self.max_jpeg_pixels <= MAX_IMAGE_SIDE * MAX_IMAGE_SIDE:
+            raise ConfigError(f"--max-jpeg-pixels {self.max_jpeg_pixels} must be between 1 and "
+                              f"{MAX_IMAGE_SIDE * MAX_IMAGE_SIDE}")
 
 
-def decode_color(frame: Frame) -> np.ndarray:
-    """The frame's colour as a writable-or-not uint8 HxWx3 BGR array; ValueError if the JPEG is broken."""
+def decode_color(frame: Frame, max_jpeg_pixels: int) -> np.ndarray:
+    """The frame's colour as a writable-or-not uint8 HxWx3 BGR array; ValueError if the JPEG is broken or too big.
+
+    A JPEG's header is read before the decoder sees it: the decoder allocates whatever size the header claims.
+    """
     if frame.color_format is ColorFormat.BGR8:
         assert frame.color is not None
         return frame.color.numpy()
+    check_jpeg(frame.jpeg or b"", frame.width, frame.height, max_jpeg_pixels)
     img = cv2.imdecode(np.frombuffer(frame.jpeg or b"", np.uint8), cv2.IMREAD_COLOR)
     if img is None or img.shape[:2] != (frame.height, frame.width):
         raise ValueError(f"frame {frame.header.seq}: JPEG does not decode to {frame.width}x{frame.height}")
@@ -97,7 +107,7 @@ class HandTracker:
         self.seq = 0
 
     def process(self, frame: Frame) -> Hand:
-        bgr = decode_color(frame)
+        bgr = decode_color(frame, self.cfg.max_jpeg_pixels)
         ts = int(round(frame.header.capture_time * 1000))
         dets = self.landmarker.detect(bgr, ts)
         det = select_operator(dets, self.cfg.operator_hand)

@@ -24,6 +24,7 @@ from typing import IO
 
 import numpy as np
 
+from common.autopilot import sim_args
 from common.bus import Bus, BusConfig, find_free_port_base, open_session
 from common.keys import Stream
 from common.messages import Command, LinkState, Telemetry
@@ -234,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
                 link = f"tcp:127.0.0.1:{free_tcp_port()}"
                 sim_csv = (out / "trajectory.csv").resolve()
                 pipe.start("sim", "--mavlink", link, "--position-estimate-s", str(ns.position_estimate_s),
-                           "--trajectory", str(sim_csv))
+                           "--trajectory", str(sim_csv), *sim_args())
             pipe.start("flightlink", "--link", link)
             pipe.start("arbiter")
             pipe.start("gesture", *model)

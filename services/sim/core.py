@@ -5,20 +5,28 @@ seconds on the caller's clock (`step(now)`); nothing reads the wall clock, so un
 microseconds.
 
 The figures in `CopterParams` come from the real ArduCopter 4.7 SITL recordings in shared/data/ardupilot
-(`characteristics.json`) and its parameter list. The model is deliberately simple: every controlled axis
-(horizontal velocity, climb rate, yaw rate) is a first-order lag behind a dead time, fitted to the measured t63
-and t95, with an acceleration limit. It reproduces the measured step times to within about 20 %, the stick
-gains, timeouts, landing speed and disarm timing to within about 10 % (`tests/test_sim_core.py` checks this
-against the recordings). It does not reproduce the jerk-limited S-shape, overshoot or ringing, and there is
+(`characteristics.json`) and its parameter list. The copter also has ArduCopter's parameters by name
+(`Copter.parameters`, read and written by the MAVLink parameter protocol): those in `PARAM_FIELDS` set the
+figures they name, the others drive the GCS failsafe (FS_GCS_*, MAV_GCS_SYSID), the fences (FENCE_*) and
+fence avoidance (AVOID_ENABLE) as recordings 7 to 10 show them.
+
+The model is deliberately simple: every controlled axis (horizontal velocity, climb rate, yaw rate) is a
+first-order lag behind a dead time, fitted to the measured t63 and t95, with an acceleration limit. It reproduces
+the measured step times to within about 20 %, the stick gains, timeouts, landing speed and disarm timing, the
+failsafe LAND and RTL timings and speeds and the fence stops to within about 10 % (tests/test_sim_*.py check
+this against the recordings). It does not reproduce the jerk-limited S-shape, overshoot or ringing, and there is
 no wind, so a zero velocity demand holds position exactly.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 from collections import deque
 from dataclasses import dataclass, field
+
+from common.autopilot import ARDUCOPTER_DEFAULTS, FenceAction, FenceType, GcsFailsafe
 
 G = 9.80665
 
@@ -40,6 +48,42 @@ NEEDS_POSITION = frozenset({Mode.GUIDED, Mode.LOITER, Mode.POSHOLD, Mode.RTL})
 # Modes that fly the pilot's sticks (RC input or RC_CHANNELS_OVERRIDE).
 PILOT_MODES = frozenset({Mode.STABILIZE, Mode.ALT_HOLD, Mode.LOITER, Mode.POSHOLD})
 NOT_ARMABLE = frozenset({Mode.LAND, Mode.RTL})
+
+
+class RtlPhase(enum.StrEnum):
+    """ArduCopter's RTL, in order: climb to the return altitude, fly home, wait over it, descend and land."""
+
+    CLIMB = "CLIMB"
+    RETURN = "RETURN"
+    LOITER = "LOITER"
+    DESCEND = "DESCEND"
+
+
+# What each FS_GCS_ENABLE does here. The simulator flies no AUTO mission, SmartRTL or BRAKE, so the options that
+# start one do what ArduCopter does when it cannot: RTL, or LAND where the option's fallback is a landing.
+GCS_FAILSAFE_MODE: dict[GcsFailsafe, Mode | None] = {
+    GcsFailsafe.DISABLED: None,
+    GcsFailsafe.RTL: Mode.RTL,
+    GcsFailsafe.CONTINUE_MISSION: Mode.RTL,
+    GcsFailsafe.SMARTRTL_OR_RTL: Mode.RTL,
+    GcsFailsafe.SMARTRTL_OR_LAND: Mode.LAND,
+    GcsFailsafe.LAND: Mode.LAND,
+    GcsFailsafe.AUTO_DO_LAND_START_OR_RTL: Mode.RTL,
+    GcsFailsafe.BRAKE_OR_LAND: Mode.LAND,
+}
+# And each FENCE_ACTION (REPORT_ONLY: the text and FENCE_STATUS, no mode change).
+FENCE_ACTION_MODE: dict[FenceAction, Mode | None] = {
+    FenceAction.REPORT_ONLY: None,
+    FenceAction.RTL_OR_LAND: Mode.RTL,
+    FenceAction.ALWAYS_LAND: Mode.LAND,
+    FenceAction.SMARTRTL_OR_RTL_OR_LAND: Mode.RTL,
+    FenceAction.BRAKE_OR_LAND: Mode.LAND,
+    FenceAction.SMARTRTL_OR_LAND: Mode.LAND,
+}
+FENCE_TEXT = {FenceType.ALT_MAX: "Max Alt fence breached", FenceType.CIRCLE: "Circle fence breached"}
+FS_OPTION_CONTINUE_IF_LANDING = 8  # FS_OPTIONS bit: a failsafe does not interrupt a landing
+FS_OPTION_GCS_CONTINUE_PILOT_CONTROL = 16  # FS_OPTIONS bit: a GCS failsafe leaves the pilot's modes alone
+AVOID_USE_FENCE = 1  # AVOID_ENABLE bit: velocities are slowed to stop inside the fence (GUIDED, here)
 
 
 class Result(enum.StrEnum):
@@ -66,7 +110,83 @@ class Severity(enum.StrEnum):
 
     CRITICAL = "CRITICAL"
     WARNING = "WARNING"
+    NOTICE = "NOTICE"
     INFO = "INFO"
+
+
+class ParamType(enum.StrEnum):
+    """How ArduPilot stores a parameter (named like MAV_PARAM_TYPE_*): integers are rounded and range-checked."""
+
+    INT8 = "INT8"
+    INT16 = "INT16"
+    INT32 = "INT32"
+    REAL32 = "REAL32"
+
+
+_INT_RANGE = {ParamType.INT8: (-128, 127), ParamType.INT16: (-32768, 32767),
+              ParamType.INT32: (-2 ** 31, 2 ** 31 - 1)}
+
+# The storage type of every parameter the simulator knows, as ArduCopter 4.7 reported it (params.csv,
+# mav_param_type column: 2 INT8, 4 INT16, 6 INT32, 9 REAL32).
+PARAM_TYPES: dict[str, ParamType] = {
+    "AVOID_ENABLE": ParamType.INT8,
+    "DISARM_DELAY": ParamType.INT8,
+    "FENCE_ACTION": ParamType.INT8,
+    "FENCE_ALT_MAX": ParamType.REAL32,
+    "FENCE_ENABLE": ParamType.INT8,
+    "FENCE_MARGIN": ParamType.REAL32,
+    "FENCE_RADIUS": ParamType.REAL32,
+    "FENCE_TYPE": ParamType.INT8,
+    "FS_GCS_ENABLE": ParamType.INT8,
+    "FS_GCS_TIMEOUT": ParamType.REAL32,
+    "FS_OPTIONS": ParamType.INT32,
+    "GUID_TIMEOUT": ParamType.REAL32,
+    "LAND_ALT_LOW": ParamType.INT16,
+    "LAND_SPEED": ParamType.INT16,
+    "MAV_GCS_SYSID": ParamType.INT16,
+    "PILOT_SPEED_UP": ParamType.INT16,
+    "RC_OVERRIDE_TIME": ParamType.REAL32,
+    "RTL_ALT": ParamType.INT32,
+    "RTL_CONE_SLOPE": ParamType.REAL32,
+    "RTL_LOIT_TIME": ParamType.INT32,
+    "WPNAV_SPEED_DN": ParamType.REAL32,
+    "WPNAV_SPEED_UP": ParamType.REAL32,
+}
+
+# Parameters that set a CopterParams figure: (field, SI units per parameter unit).
+PARAM_FIELDS: dict[str, tuple[str, float]] = {
+    "GUID_TIMEOUT": ("guid_timeout_s", 1.0),
+    "RC_OVERRIDE_TIME": ("rc_override_time_s", 1.0),
+    "DISARM_DELAY": ("disarm_delay_s", 1.0),
+    "LAND_SPEED": ("land_speed", 0.01),  # cm/s
+    "PILOT_SPEED_UP": ("pilot_speed_up", 0.01),  # cm/s
+    "RTL_ALT": ("rtl_alt", 0.01),  # cm
+    "RTL_CONE_SLOPE": ("rtl_cone_slope", 1.0),
+    "RTL_LOIT_TIME": ("rtl_loiter_s", 0.001),  # ms
+    "WPNAV_SPEED_UP": ("wp_speed_up", 0.01),  # cm/s
+    "WPNAV_SPEED_DN": ("wp_speed_down", 0.01),  # cm/s
+    "LAND_ALT_LOW": ("land_alt_low", 0.01),  # cm
+}
+
+
+if not set(PARAM_TYPES) <= set(ARDUCOPTER_DEFAULTS):
+    raise ImportError(f"no ArduCopter default for {sorted(set(PARAM_TYPES) - set(ARDUCOPTER_DEFAULTS))}")
+
+
+def _si(name: str) -> float:
+    return ARDUCOPTER_DEFAULTS[name] * PARAM_FIELDS[name][1]
+
+
+def store_param(name: str, value: float, old: float) -> float:
+    """What ArduPilot keeps when `value` is written: integers rounded, an integer out of its type's range
+    leaves the old value."""
+    kind = PARAM_TYPES[name]
+    if kind is ParamType.REAL32:
+        return float(value)
+    lo, hi = _INT_RANGE[kind]
+    if not lo - 0.5 < value < hi + 0.5:
+        return old
+    return float(round(value))
 
 
 @dataclass(frozen=True)
@@ -84,7 +204,7 @@ class CopterParams:
     yaw_dead_s: float = 0.23
     yaw_tau_s: float = 0.055
     auto_yaw_rate_max: float = 1.3  # nose turns toward the travel direction (WP_YAW_BEHAVIOR 2), ~71 deg/s seen
-    guid_timeout_s: float = 3.0  # GUID_TIMEOUT
+    guid_timeout_s: float = _si("GUID_TIMEOUT")
     # take-off: climb starts 3.8 s after arming (spool-up) or 1.45 s after the ACK when armed long before
     spool_up_s: float = 3.3
     takeoff_delay_s: float = 1.0
@@ -102,7 +222,7 @@ class CopterParams:
     loiter_brake_accel: float = 0.95
     # pilot climb: throttle 1700 -> 0.63 m/s, t63 0.66 s, t95 1.14 s; 1000 -> 2.5 m/s down
     thr_dz_us: int = 100  # THR_DZ
-    pilot_speed_up: float = 2.5  # PILOT_SPEED_UP (PILOT_SPEED_DN 0 = the same)
+    pilot_speed_up: float = _si("PILOT_SPEED_UP")  # PILOT_SPEED_DN 0 = the same
     pilot_v_dead_s: float = 0.415
     pilot_v_tau_s: float = 0.243
     # pilot yaw: 1700 -> 1.375 rad/s
@@ -116,14 +236,41 @@ class CopterParams:
     angle_tau_s: float = 0.15  # ATC_INPUT_TC
     # LAND: 0.49 m/s (LAND_SPEED 50 cm/s), descent starts 0.21 s after the command,
     # ON_GROUND 1.6 s after touchdown, disarmed 2.1 s after touchdown
-    land_speed: float = 0.5
+    land_speed: float = _si("LAND_SPEED")
     land_detect_s: float = 1.6
     land_disarm_s: float = 2.1
-    disarm_delay_s: float = 10.0  # DISARM_DELAY: armed on the ground with the throttle low
-    rc_override_time_s: float = 3.0  # RC_OVERRIDE_TIME
-    rtl_speed: float = 5.0
+    disarm_delay_s: float = _si("DISARM_DELAY")  # armed on the ground with the throttle low; 0 = never
+    rc_override_time_s: float = _si("RC_OVERRIDE_TIME")
+    # RTL (recording 8): climb to RTL_ALT (lowered near home by RTL_CONE_SLOPE), fly home, wait RTL_LOIT_TIME,
+    # descend at WPNAV_SPEED_DN to LAND_ALT_LOW, then land at LAND_SPEED
+    rtl_alt: float = _si("RTL_ALT")
+    rtl_cone_slope: float = _si("RTL_CONE_SLOPE")
+    rtl_loiter_s: float = _si("RTL_LOIT_TIME")
+    wp_speed_up: float = _si("WPNAV_SPEED_UP")
+    wp_speed_down: float = _si("WPNAV_SPEED_DN")
+    land_alt_low: float = _si("LAND_ALT_LOW")
     # what SITL's own RC receiver gives when nothing overrides it (ch1..ch8)
     receiver: tuple[int, ...] = (1500, 1500, 1000, 1500, 1800, 1000, 1000, 1800)
+    # the climb to RTL_ALT peaks at 2.44 m/s (WPNAV_SPEED_UP) and tops out at 15 m with no overshoot: an
+    # acceleration-limited climb towards a target that slows like a square-root controller (fitted)
+    wp_accel_z: float = 0.9
+    rtl_alt_kp: float = 1.0
+    rtl_alt_accel: float = 0.6
+    rtl_min_climb: float = 2.5  # near home the cone lowers the return altitude, but not below 2.5 m of climb
+    rtl_return_before_top_m: float = 2.0  # the return leg starts with this much climb left (seen leaving at 13.7 m)
+    # the return leg's speed rises like a jerk-limited move: its peak grows with the leg's length, fitted to the
+    # recorded 2.36 m/s over 7.9 m (FS RTL) and 3.15 m/s over 12.1 m (circle fence RTL)
+    rtl_jerk: float = 0.84
+    rtl_stop_kp: float = 0.5
+    rtl_stop_accel: float = 1.3
+    rtl_home_radius_m: float = 0.3  # RTL_LOIT_TIME counts from when the copter is this close to home and still
+    land_pause_s: float = 4.0  # a failsafe LAND holds 4 s before descending (the descent starts 4.23 s after)
+    # AC_Avoid with a fence: the velocity towards the fence is limited to what stops at the fence less its margin
+    # (the GUIDED climb target falls to 0.90/0.57/0.24/0.10 m/s at 0.93/0.61/0.27/0.12 m from the margin)
+    avoid_kp: float = 0.9
+    avoid_accel: float = 3.0  # AVOID_ACCEL_MAX
+    fence_recovery_s: float = 10.0  # manual recovery: no new fence action for 10 s after a mode change
+    fence_backup_m: float = 20.0  # while breached, a new breach counts 20 m further up (or out)
     battery_full_v: float = 12.6
     battery_empty_v: float = 10.5
     battery_capacity_s: float = 1200.0  # flight seconds from full to empty
@@ -158,6 +305,15 @@ class Lag:
 
 def _wrap(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def stopping_speed(distance: float, kp: float, accel: float) -> float:
+    """The speed towards a point `distance` away (negative: away from it) that stops there: linear close to it,
+    bounded by a constant deceleration further out (the shape of ArduPilot's square-root controller)."""
+    linear = accel / (kp * kp)
+    d = abs(distance)
+    speed = kp * d if d <= linear else math.sqrt(2.0 * accel * (d - linear / 2.0))
+    return math.copysign(speed, distance)
 
 
 def stick_fraction(pwm: int, dz_us: int) -> float:
@@ -232,6 +388,26 @@ class Copter:
         self._touchdown_at: float | None = None
         self._on_ground_since: float | None = self.now
         self._flight_s = 0.0
+        self.gcs_last_seen: float | None = None  # never seen: the GCS failsafe waits for a first heartbeat
+        self.gcs_failsafe = False
+        self.home = (0.0, 0.0)  # north, east: where it last armed
+        self.rtl_phase = RtlPhase.CLIMB
+        self._rtl_alt = 0.0
+        self._rtl_speed = 0.0
+        self._rtl_home_since: float | None = None
+        self._land_pause_until = -math.inf
+        self.fence_breached: frozenset[FenceType] = frozenset()
+        self.fence_breach_count = 0
+        self.fence_breach_type: FenceType | None = None
+        self.fence_breach_time = 0.0
+        self._fence_backup: dict[FenceType, float] = {}  # the backup fences while breached
+        self._fence_recovery_until = -math.inf
+        # the GUIDED velocity being flown, after avoidance (what POSITION_TARGET_LOCAL_NED reports)
+        self.velocity_flown: tuple[float, float, float] | None = None
+        # ArduCopter's parameters by name; those in PARAM_FIELDS mirror `params`
+        self.parameters: dict[str, float] = {name: ARDUCOPTER_DEFAULTS[name] for name in sorted(PARAM_TYPES)}
+        for name, (attr, scale) in PARAM_FIELDS.items():
+            self.parameters[name] = getattr(self.params, attr) / scale
 
     # ---------------------------------------------------------------------------------------------------
     # state
@@ -267,6 +443,28 @@ class Copter:
         return out
 
     # ---------------------------------------------------------------------------------------------------
+    # parameters
+
+    def param(self, name: str) -> float:
+        return self.parameters[name]
+
+    def set_param(self, name: str, value: float) -> float | None:
+        """PARAM_SET: the value now stored, or None (no answer) for an unknown name or a value that is not a
+        number, as ArduPilot ignores those."""
+        if name not in self.parameters or not math.isfinite(value):
+            return None
+        stored = store_param(name, value, self.parameters[name])
+        self.parameters[name] = stored
+        if name in PARAM_FIELDS:
+            attr, scale = PARAM_FIELDS[name]
+            self.params = dataclasses.replace(self.params, **{attr: stored * scale})
+        return stored
+
+    def gcs_seen(self) -> None:
+        """A HEARTBEAT (or RC override, or MANUAL_CONTROL) from MAV_GCS_SYSID: the ground station is alive."""
+        self.gcs_last_seen = self.now
+
+    # ---------------------------------------------------------------------------------------------------
     # commands
 
     def arm(self, force: bool = False) -> Result:
@@ -287,6 +485,7 @@ class Copter:
                 return Result.FAILED
         self.armed = True
         self.armed_at = self.now
+        self.home = (self.pos[0], self.pos[1])
         self._on_ground_since = self.now
         self._say("Arming motors")
         return Result.ACCEPTED
@@ -301,6 +500,8 @@ class Copter:
 
     def _disarm(self) -> None:
         self.armed = False
+        self.fence_breached = frozenset()
+        self._fence_backup.clear()
         self.takeoff_height = None
         self._takeoff_at = math.inf
         self._say("Disarming motors")
@@ -331,7 +532,14 @@ class Copter:
             self._say("Mode change failed: Need Position Estimate", Severity.WARNING)
             return Result.FAILED
         self._enter(mode)
+        if self.fence_breached:
+            self._manual_recovery()
         return Result.ACCEPTED
+
+    def _manual_recovery(self) -> None:
+        """A mode change while a fence is breached: the pilot or GCS is given time to fly back."""
+        self._fence_recovery_until = self.now + self.params.fence_recovery_s
+        self._say("Manual recovery started")
 
     def _enter(self, mode: Mode) -> None:
         self.mode = mode
@@ -343,6 +551,26 @@ class Copter:
         if mode is Mode.LAND and not self.landed:
             self.landed_state = Landed.LANDING
         self._centred_since = None
+        self._land_pause_until = -math.inf
+        self.velocity_flown = None
+        if mode is Mode.RTL:
+            self._start_rtl()
+
+    def _start_rtl(self) -> None:
+        p = self.params
+        alt = self.altitude
+        target = p.rtl_alt
+        if p.rtl_cone_slope > 0:
+            target = min(target, max(self._home_distance() * p.rtl_cone_slope, alt + p.rtl_min_climb))
+        target = max(target, alt)
+        if self._fence_on(FenceType.ALT_MAX):
+            target = min(target, self.param("FENCE_ALT_MAX"))
+        self._rtl_alt = target
+        self._rtl_home_since = None
+        self.rtl_phase = RtlPhase.DESCEND if self.landed else RtlPhase.CLIMB
+
+    def _home_distance(self) -> float:
+        return math.hypot(self.pos[0] - self.home[0], self.pos[1] - self.home[1])
 
     def set_velocity(self, north: float, east: float, down: float, yaw_rate: float | None,
                      body: bool = False) -> bool:
@@ -374,6 +602,7 @@ class Copter:
                 continue
             self.rc_override[i] = None if v == 0 else max(800, min(2200, v))
         self.rc_override_time = self.now
+        self.gcs_seen()  # overrides come from MAV_GCS_SYSID only, and show it is alive
 
     # ---------------------------------------------------------------------------------------------------
     # dynamics
@@ -408,10 +637,13 @@ class Copter:
             else:
                 self._fly_angles(now, dt, rc)
             v_dead, v_tau = (p.pilot_v_dead_s, p.pilot_v_tau_s) if self.mode in PILOT_MODES else (p.v_dead_s, p.v_tau_s)
+            v_accel = None
             if self.mode is Mode.LAND:
                 v_dead = 0.21
+            elif self.mode is Mode.RTL:
+                v_accel = p.wp_accel_z
             self._vd.set(now, vd)
-            self.vel[2] = self._vd.update(now, dt, v_dead, v_tau)
+            self.vel[2] = self._vd.update(now, dt, v_dead, v_tau, v_accel)
             y_dead, y_tau = ((p.pilot_yaw_dead_s, p.pilot_yaw_tau_s) if self.mode in PILOT_MODES
                              else (p.yaw_dead_s, p.yaw_tau_s))
             self._yr.set(now, yr)
@@ -422,6 +654,8 @@ class Copter:
             self.yaw = _wrap(self.yaw + self.yaw_rate * dt)
         self._ground(now)
         self._automatic(now, rc)
+        self._check_gcs_failsafe(now)
+        self._check_fence(now)
 
     def _lifting(self, now: float, vd: float) -> bool:
         """On the ground, armed: does anything ask to leave it (a take-off under way, climb on the stick)?"""
@@ -452,10 +686,13 @@ class Copter:
                 return (0.0, 0.0), -climb, 0.0
             vt = self.velocity_target
             if vt is not None and now - vt.time <= p.guid_timeout_s:
+                n, e, d = self._avoid(vt.north, vt.east, vt.down)
+                self.velocity_flown = (n, e, d)
                 yr = vt.yaw_rate
                 if yr is None:
-                    yr = self._auto_yaw(vt.north, vt.east)
-                return (vt.north, vt.east), vt.down, yr
+                    yr = self._auto_yaw(n, e)
+                return (n, e), d, yr
+            self.velocity_flown = None
             at = self.attitude_target
             if at is not None:
                 if now - at.time > p.guid_timeout_s:
@@ -466,14 +703,9 @@ class Copter:
                 return None, -climb, yaw_rate
             return (0.0, 0.0), 0.0, 0.0
         if mode is Mode.LAND:
-            return (0.0, 0.0), p.land_speed, 0.0
+            return (0.0, 0.0), (0.0 if now < self._land_pause_until else p.land_speed), 0.0
         if mode is Mode.RTL:
-            d = math.hypot(self.pos[0], self.pos[1])
-            if d < 0.5:
-                return (0.0, 0.0), p.land_speed, 0.0
-            speed = min(p.rtl_speed, 0.5 * d)
-            n, e = -self.pos[0] / d * speed, -self.pos[1] / d * speed
-            return (n, e), 0.0, self._auto_yaw(n, e)
+            return self._rtl_demand(now)
         # pilot modes
         climb = pilot_climb_rate(rc[2], p)
         yaw_rate = stick_fraction(rc[3], p.yaw_dz_us) * p.pilot_yaw_rate_max
@@ -488,6 +720,59 @@ class Copter:
             c, s = math.cos(self.yaw), math.sin(self.yaw)
             return (c * fwd - s * right, s * fwd + c * right), -climb, yaw_rate
         return None, -climb, yaw_rate
+
+    def _rtl_demand(self, now: float) -> tuple[tuple[float, float], float, float]:
+        p = self.params
+        alt = self.altitude
+        climb = stopping_speed(self._rtl_alt - alt, p.rtl_alt_kp, p.rtl_alt_accel)
+        climb = max(-p.wp_speed_down, min(p.wp_speed_up, climb))
+        dn, de = self.home[0] - self.pos[0], self.home[1] - self.pos[1]
+        dist = math.hypot(dn, de)
+        if self.rtl_phase is RtlPhase.CLIMB and self._rtl_alt - alt <= p.rtl_return_before_top_m:
+            self.rtl_phase = RtlPhase.RETURN
+            self._rtl_speed = (p.rtl_jerk * dist * dist / 4.0) ** (1.0 / 3.0)
+        if self.rtl_phase is RtlPhase.CLIMB:
+            return (0.0, 0.0), -climb, 0.0
+        if self.rtl_phase is RtlPhase.RETURN:
+            speed = min(self._rtl_speed, stopping_speed(dist, p.rtl_stop_kp, p.rtl_stop_accel))
+            n, e = (dn / dist * speed, de / dist * speed) if dist > 1e-6 else (0.0, 0.0)
+            if dist < p.rtl_home_radius_m and math.hypot(self.vel[0], self.vel[1]) < 0.1:
+                self.rtl_phase = RtlPhase.LOITER
+                self._rtl_home_since = now
+            return (n, e), -climb, self._auto_yaw(n, e)
+        hold = (dn, de)  # a gentle pull onto home while waiting and descending
+        if self.rtl_phase is RtlPhase.LOITER:
+            if self._rtl_home_since is not None and now - self._rtl_home_since >= p.rtl_loiter_s:
+                self.rtl_phase = RtlPhase.DESCEND
+                if not self.landed:
+                    self.landed_state = Landed.LANDING
+            return hold, -climb, 0.0
+        down = p.wp_speed_down if alt > p.land_alt_low else p.land_speed
+        return hold, down, 0.0
+
+    def _fence_on(self, kind: FenceType) -> bool:
+        return self.param("FENCE_ENABLE") >= 1 and bool(int(self.param("FENCE_TYPE")) & kind)
+
+    def _avoid(self, north: float, east: float, down: float) -> tuple[float, float, float]:
+        """GUIDED velocity slowed so that the copter stops FENCE_MARGIN inside the fence (AVOID_ENABLE)."""
+        if not int(self.param("AVOID_ENABLE")) & AVOID_USE_FENCE:
+            return north, east, down
+        p = self.params
+        margin = self.param("FENCE_MARGIN")
+        if self._fence_on(FenceType.ALT_MAX):
+            room = self.param("FENCE_ALT_MAX") - margin - self.altitude
+            down = max(down, -stopping_speed(room, p.avoid_kp, p.avoid_accel))
+        if self._fence_on(FenceType.CIRCLE):
+            rn, re = self.pos[0] - self.home[0], self.pos[1] - self.home[1]
+            d = math.hypot(rn, re)
+            if d > 1e-6:
+                un, ue = rn / d, re / d
+                outward = north * un + east * ue
+                allowed = stopping_speed(self.param("FENCE_RADIUS") - margin - d, p.avoid_kp, p.avoid_accel)
+                if outward > allowed:
+                    north -= (outward - allowed) * un
+                    east -= (outward - allowed) * ue
+        return north, east, down
 
     def _auto_yaw(self, north: float, east: float) -> float:
         if math.hypot(north, east) < 0.3:
@@ -554,7 +839,8 @@ class Copter:
             if self.landed and self.pos[2] < -0.05:
                 self.landed = False
             if not self.landed:
-                self.landed_state = Landed.LANDING if self.mode is Mode.LAND else (
+                landing = self.mode is Mode.LAND or (self.mode is Mode.RTL and self.rtl_phase is RtlPhase.DESCEND)
+                self.landed_state = Landed.LANDING if landing else (
                     Landed.TAKEOFF if self.takeoff_height is not None else Landed.IN_AIR)
 
     def _automatic(self, now: float, rc: list[int]) -> None:
@@ -569,7 +855,8 @@ class Copter:
         if self.landed and self.takeoff_height is None and self._on_ground_since is not None:
             thr_low = rc[2] <= p.receiver[2] + 30 if self.mode not in (Mode.LOITER, Mode.POSHOLD, Mode.ALT_HOLD) \
                 else pilot_climb_rate(rc[2], p) <= 0
-            if thr_low and now - max(self._on_ground_since, self.armed_at) >= p.disarm_delay_s:
+            if (thr_low and p.disarm_delay_s > 0
+                    and now - max(self._on_ground_since, self.armed_at) >= p.disarm_delay_s):
                 self._disarm()
                 return
         if (self.takeoff_height is not None and not self.landed
@@ -577,3 +864,81 @@ class Copter:
             # take-off complete: GUIDED holds this height until a set-point arrives
             self.takeoff_height = None
             self.landed_state = Landed.IN_AIR
+
+    def _check_gcs_failsafe(self, now: float) -> None:
+        """ArduCopter's GCS failsafe: once the GCS has been heard, FS_GCS_TIMEOUT of silence while armed
+        switches to FS_GCS_ENABLE's mode, except on the ground (disarms), in a landing with FS_OPTIONS
+        "continue if landing", or in a pilot's mode with "continue in pilot control" (the default 16). It clears
+        when the GCS is heard again; the mode stays."""
+        if self.gcs_last_seen is None:
+            return
+        value = int(self.param("FS_GCS_ENABLE"))
+        action = GcsFailsafe(value) if value in GcsFailsafe._value2member_map_ else GcsFailsafe.LAND
+        silent = now - self.gcs_last_seen > self.param("FS_GCS_TIMEOUT")
+        if not silent:
+            if self.gcs_failsafe:
+                self.gcs_failsafe = False
+                self._say("GCS Failsafe Cleared", Severity.WARNING)
+            return
+        if self.gcs_failsafe or action is GcsFailsafe.DISABLED or not self.armed:
+            return
+        self.gcs_failsafe = True
+        self._say("GCS Failsafe", Severity.WARNING)
+        self.rc_override = [None] * 8  # the receiver takes over again
+        if self.landed:
+            self._disarm()
+            return
+        options = int(self.param("FS_OPTIONS"))
+        if options & FS_OPTION_CONTINUE_IF_LANDING and self.landed_state is Landed.LANDING:
+            return
+        if options & FS_OPTION_GCS_CONTINUE_PILOT_CONTROL and self.mode in PILOT_MODES:
+            return
+        self._failsafe_mode(GCS_FAILSAFE_MODE[action], pause=True)
+
+    def _failsafe_mode(self, mode: Mode | None, pause: bool) -> None:
+        """RTL, or LAND when RTL is impossible (no position); a failsafe LAND may first hold for a few seconds."""
+        if mode is None or mode is self.mode:
+            return
+        if mode is Mode.RTL and not self.has_position:
+            mode = Mode.LAND
+        self._enter(mode)
+        if mode is Mode.LAND and pause:
+            self._land_pause_until = self.now + self.params.land_pause_s
+
+    def _check_fence(self, now: float) -> None:
+        """FENCE_ALT_MAX and FENCE_RADIUS (around home) while armed and flying: a new breach is counted
+        (FENCE_STATUS) and, outside the manual-recovery window, announced and answered with FENCE_ACTION."""
+        if self.param("FENCE_ENABLE") < 1 or not self.armed:
+            self.fence_breached = frozenset()
+            self._fence_backup.clear()
+            return
+        if self.landed:
+            return
+        beyond = {}  # how far up (altitude) or out (circle) the copter is, for each fence it is outside
+        if self._fence_on(FenceType.ALT_MAX) and self.altitude > self.param("FENCE_ALT_MAX"):
+            beyond[FenceType.ALT_MAX] = self.altitude
+        if self._fence_on(FenceType.CIRCLE) and (d := self._home_distance()) > self.param("FENCE_RADIUS"):
+            beyond[FenceType.CIRCLE] = d
+        new = {k for k, v in beyond.items() if k not in self.fence_breached or v > self._fence_backup[k]}
+        if self.fence_breached and not beyond:
+            self._say("Fence breach cleared", Severity.NOTICE)
+        self.fence_breached = frozenset(beyond)
+        for kind in list(self._fence_backup):
+            if kind not in beyond:
+                del self._fence_backup[kind]
+        if not new:
+            return
+        for kind in new:
+            self._fence_backup[kind] = beyond[kind] + self.params.fence_backup_m
+        self.fence_breach_count += 1
+        self.fence_breach_type = min(new)
+        self.fence_breach_time = now
+        if now < self._fence_recovery_until:
+            return  # the pilot or GCS is recovering: counted, nothing else
+        for kind in sorted(new):
+            self._say(FENCE_TEXT[kind], Severity.NOTICE)
+        action = int(self.param("FENCE_ACTION"))
+        mode = FENCE_ACTION_MODE[FenceAction(action)] if action in FenceAction._value2member_map_ else Mode.RTL
+        if mode is not None:
+            self._failsafe_mode(mode, pause=False)
+            self._manual_recovery()

@@ -1,7 +1,9 @@
 """The simulated ArduCopter's MAVLink side: transports (TCP server, UDP) and packets <-> `Copter` calls.
 
 Thin on purpose: every decision is in `services.sim.core`; this module only maps MAVLink enums onto the
-core's vocabulary and schedules the streams a client asked for with MAV_CMD_SET_MESSAGE_INTERVAL.
+core's vocabulary, answers the parameter protocol from the copter's parameters, tells the copter when
+MAV_GCS_SYSID is heard (the GCS failsafe), and schedules the streams a client asked for with
+MAV_CMD_SET_MESSAGE_INTERVAL (plus FENCE_STATUS, unasked, at a breach).
 """
 
 from __future__ import annotations
@@ -22,7 +24,8 @@ os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported, or it s
 
 from pymavlink import mavutil
 
-from services.sim.core import Copter, Landed, Result, Severity
+from common.autopilot import FenceType
+from services.sim.core import PARAM_TYPES, Copter, Landed, ParamType, Result, Severity
 
 mavlink = mavutil.mavlink
 log = logging.getLogger("omnirace.sim.link")
@@ -32,6 +35,7 @@ ARM_DISARM_FORCE = 21196
 SIGNING_EPOCH = 1420070400  # MAVLink 2 signing timestamps count 10 us units from 2015-01-01
 MODE_NUMBERS = {name: num for num, name in mavutil.mode_mapping_acm.items()}
 MAX_DATAGRAM = 65535
+PARAM_INDEX_NONE = 65535  # ArduPilot's param_index in a PARAM_VALUE answering a read by name or a set
 
 
 def signing_secret(key: str) -> bytes:
@@ -220,6 +224,8 @@ class LinkStats:
 _RESULT = {r: getattr(mavlink, f"MAV_RESULT_{r.value}") for r in Result}
 _LANDED = {s: getattr(mavlink, f"MAV_LANDED_STATE_{s.value}") for s in Landed}
 _SEVERITY = {s: getattr(mavlink, f"MAV_SEVERITY_{s.value}") for s in Severity}
+_PARAM_TYPE = {t: getattr(mavlink, f"MAV_PARAM_TYPE_{t.value}") for t in ParamType}
+_FENCE_BREACH = {FenceType.ALT_MAX: mavlink.FENCE_BREACH_MAXALT, FenceType.CIRCLE: mavlink.FENCE_BREACH_BOUNDARY}
 _EKF_GOOD = (mavlink.EKF_ATTITUDE | mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_VELOCITY_VERT | mavlink.EKF_POS_HORIZ_REL
              | mavlink.EKF_POS_HORIZ_ABS | mavlink.EKF_POS_VERT_ABS | mavlink.EKF_PRED_POS_HORIZ_REL
              | mavlink.EKF_PRED_POS_HORIZ_ABS)
@@ -249,12 +255,10 @@ def quaternion_to_euler(q: list[float]) -> tuple[float, float, float]:
 class SimEndpoint:
     """One copter behind one transport. `tick(now)` steps the copter and sends what is due."""
 
-    def __init__(self, copter: Copter, transport: Transport, *, system_id: int = 1, gcs_sysid: int = 255,
-                 signing_key: str = "", home: tuple[float, float, float] = (-35.363261, 149.165230, 584.0)):
+    def __init__(self, copter: Copter, transport: Transport, *, system_id: int = 1, signing_key: str = "", home: tuple[float, float, float] = (-35.363261, 149.165230, 584.0)):
         self.copter = copter
         self.transport = transport
         self.system_id = system_id
-        self.gcs_sysid = gcs_sysid
         self.home = home
         self.writer = _Writer(transport)
         self.mav = mavlink.MAVLink(self.writer, srcSystem=system_id, srcComponent=mavlink.MAV_COMP_ID_AUTOPILOT1)
@@ -273,6 +277,7 @@ class SimEndpoint:
         self.boot = time.monotonic()
         self.intervals: dict[int, float] = {}
         self._due: dict[int, float] = {}
+        self._fence_breaches_sent = copter.fence_breach_count
         self.reset_streams()
         if isinstance(transport, TcpServer):
             transport.on_connect = self.reset_streams
@@ -281,6 +286,12 @@ class SimEndpoint:
         """ArduPilot sends only its 1 Hz heartbeat until a client asks for streams."""
         self.intervals = {mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1.0}
         self._due = {}
+
+    @property
+    def gcs_sysid(self) -> int:
+        """MAV_GCS_SYSID: the ground station whose heartbeats keep the GCS failsafe off and whose RC overrides
+        are obeyed."""
+        return round(self.copter.param("MAV_GCS_SYSID"))
 
     def time_boot_ms(self) -> int:
         return int((time.monotonic() - self.boot) * 1000) & 0xFFFFFFFF
@@ -360,6 +371,16 @@ class SimEndpoint:
                 self._setpoint_arrived()
                 roll, pitch, yaw = quaternion_to_euler(list(m.q))
                 c.set_attitude(roll, pitch, yaw, m.thrust)
+        elif kind == "HEARTBEAT":
+            if m.get_srcSystem() == self.gcs_sysid:
+                c.gcs_seen()
+        elif kind == "MANUAL_CONTROL":
+            # not flown here, but ArduCopter counts it as the ground station being alive
+            if self._for_me(m) and m.get_srcSystem() == self.gcs_sysid:
+                c.gcs_seen()
+        elif kind in ("PARAM_REQUEST_READ", "PARAM_SET", "PARAM_REQUEST_LIST"):
+            if self._for_me(m):
+                self._param(m)
         elif kind == "RC_CHANNELS_OVERRIDE":
             if not self._for_me(m):
                 return
@@ -370,6 +391,31 @@ class SimEndpoint:
             raw = [m.chan1_raw, m.chan2_raw, m.chan3_raw, m.chan4_raw, m.chan5_raw, m.chan6_raw, m.chan7_raw,
                    m.chan8_raw]
             c.override_rc([None if v == 65535 else v for v in raw])
+
+    def _param(self, m: Any) -> None:
+        """The parameter protocol as ArduPilot answers it: a read (by name, or by index when param_index is not
+        -1) or a set gets one PARAM_VALUE, a list gets every parameter; an unknown name gets no answer."""
+        c = self.copter
+        names = list(c.parameters)
+        kind = m.get_type()
+        if kind == "PARAM_REQUEST_LIST":
+            for i, name in enumerate(names):
+                self._param_value(name, i)
+            return
+        if kind == "PARAM_REQUEST_READ" and m.param_index >= 0:
+            if m.param_index < len(names):
+                self._param_value(names[m.param_index], m.param_index)
+            return
+        name = m.param_id.rstrip("\x00") if isinstance(m.param_id, str) else m.param_id.decode(errors="replace")
+        if name not in c.parameters:
+            return
+        if kind == "PARAM_SET" and c.set_param(name, m.param_value) is None:
+            return
+        self._param_value(name, PARAM_INDEX_NONE)
+
+    def _param_value(self, name: str, index: int) -> None:
+        self.mav.param_value_send(name.encode(), self.copter.param(name), _PARAM_TYPE[PARAM_TYPES[name]],
+                                  len(self.copter.parameters), index)
 
     def _command(self, m: Any) -> None:
         c = self.copter
@@ -449,6 +495,10 @@ class SimEndpoint:
 
     def tick(self, now_mono: float) -> None:
         self.copter.step(now_mono)
+        if self.copter.fence_breach_count != self._fence_breaches_sent:
+            self._fence_breaches_sent = self.copter.fence_breach_count
+            if self.transport.connected:
+                self._fence_status()  # unasked, ahead of the breach's texts, as ArduPilot sends it
         self._flush_texts()
         if not self.transport.connected:
             return
@@ -518,13 +568,21 @@ class SimEndpoint:
         if c.mode.value != "GUIDED":
             return  # ArduCopter reports its position target only in GUIDED
         vt = c.velocity_target
-        fresh = vt is not None and c.now - vt.time <= c.params.guid_timeout_s
-        vn, ve, vd = (vt.north, vt.east, vt.down) if fresh and vt else (0.0, 0.0, 0.0)
+        flown = c.velocity_flown  # after avoidance has slowed it near a fence
+        fresh = vt is not None and flown is not None and c.now - vt.time <= c.params.guid_timeout_s
+        vn, ve, vd = flown if fresh and flown else (0.0, 0.0, 0.0)
         yr = (vt.yaw_rate or 0.0) if fresh and vt else 0.0
         mask = _POS_IGNORED | mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE \
             | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE
         self.mav.position_target_local_ned_send(self.time_boot_ms(), mavlink.MAV_FRAME_LOCAL_NED, mask,
                                                 0, 0, 0, vn, ve, vd, 0, 0, 0, 0, yr)
+
+    def _fence_status(self) -> None:
+        c = self.copter
+        kind = _FENCE_BREACH.get(c.fence_breach_type, mavlink.FENCE_BREACH_NONE)
+        breach_ms = int((c.fence_breach_time - c.start) * 1000) & 0xFFFFFFFF
+        self.mav.fence_status_send(int(bool(c.fence_breached)), c.fence_breach_count & 0xFFFF, kind, breach_ms,
+                                   mavlink.FENCE_MITIGATE_NONE)
 
     def _ekf_status(self) -> None:
         flags = _EKF_GOOD if self.copter.has_position else _EKF_CONST_POS

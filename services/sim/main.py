@@ -16,7 +16,7 @@ from typing import Any
 from common.bus import BusConfig
 from common.config import ConfigError, load, option
 from common.service import ServiceContext, StartupError, run_service
-from services.sim.core import Copter
+from services.sim.core import PARAM_TYPES, Copter, store_param
 from services.sim.link import SimEndpoint, open_transport, parse_endpoint
 
 TRAJECTORY_COLUMNS = ("time", "t", "north", "east", "down", "vn", "ve", "vd", "yaw", "roll", "pitch", "armed",
@@ -36,7 +36,8 @@ class SimConfig:
     trajectory_hz: float = option(20.0, "rows per second written to --trajectory")
     sim_rate_hz: float = option(100.0, "physics steps per second (real time)")
     system_id: int = option(1, "the simulated autopilot's MAVLink system id")
-    gcs_sysid: int = option(255, "MAV_GCS_SYSID: the only system whose RC_CHANNELS_OVERRIDE is obeyed")
+    param: tuple[str, ...] = option((), "NAME=VALUE: start with this ArduCopter parameter instead of its default "
+                                        "(like a SITL started with a parameter file), e.g. FS_GCS_ENABLE=5")
     signing_key: str = option("", "MAVLink 2 signing secret (64 hex digits or a passphrase); when set, unsigned "
                                   "packets are rejected")
     home: str = option("-35.363261,149.165230,584", "home latitude,longitude,altitude (m) for GLOBAL_POSITION_INT")
@@ -52,13 +53,36 @@ class SimConfig:
             raise ConfigError(f"--sim-rate-hz {self.sim_rate_hz} must be between 10 and 1000")
         if not 0 < self.trajectory_hz <= self.sim_rate_hz:
             raise ConfigError(f"--trajectory-hz {self.trajectory_hz} must be > 0 and at most --sim-rate-hz")
-        for name in ("system_id", "gcs_sysid"):
-            if not 1 <= getattr(self, name) <= 255:
-                raise ConfigError(f"--{name.replace('_', '-')} must be between 1 and 255")
+        if not 1 <= self.system_id <= 255:
+            raise ConfigError("--system-id must be between 1 and 255")
+        self.param_values()
         try:
             self.home_tuple()
         except ValueError:
             raise ConfigError(f"--home {self.home!r} must be LAT,LON,ALT") from None
+
+    def param_values(self) -> dict[str, float]:
+        """--param as {name: value}; a ConfigError names the first that is malformed, unknown or not finite."""
+        out: dict[str, float] = {}
+        for item in self.param:
+            name, sep, raw = item.partition("=")
+            name = name.strip().upper()
+            if not sep or not name:
+                raise ConfigError(f"--param {item!r} must be NAME=VALUE")
+            if name not in PARAM_TYPES:
+                raise ConfigError(f"--param {item!r}: the simulator has no parameter {name} "
+                                  f"(it has {', '.join(sorted(PARAM_TYPES))})")
+            try:
+                value = float(raw)
+            except ValueError:
+                raise ConfigError(f"--param {item!r}: {raw!r} is not a number") from None
+            if not math.isfinite(value):
+                raise ConfigError(f"--param {item!r}: the value must be finite")
+            if store_param(name, value, math.nan) != value:
+                raise ConfigError(f"--param {item!r}: {name} is stored as {PARAM_TYPES[name].value.lower()}, "
+                                  f"{raw} does not fit")
+            out[name] = value
+        return out
 
     def home_tuple(self) -> tuple[float, float, float]:
         lat, lon, alt = (float(v) for v in self.home.split(","))
@@ -102,8 +126,12 @@ def setup(ctx: ServiceContext) -> None:
         raise StartupError(f"cannot serve MAVLink on {cfg.mavlink}: {e}") from None
     ctx.on_stop(transport.close)
     copter = Copter(position_estimate_after_s=cfg.position_estimate_s, start=time.monotonic())
-    endpoint = SimEndpoint(copter, transport, system_id=cfg.system_id, gcs_sysid=cfg.gcs_sysid,
-                           signing_key=cfg.signing_key, home=cfg.home_tuple())
+    for name, value in cfg.param_values().items():
+        copter.set_param(name, value)
+    ctx.log.info("parameters other than the defaults: %s",
+                 " ".join(f"{n}={v:g}" for n, v in cfg.param_values().items()) or "none")
+    endpoint = SimEndpoint(copter, transport, system_id=cfg.system_id, signing_key=cfg.signing_key,
+                           home=cfg.home_tuple())
     traj: TrajectoryLog | None = None
     if cfg.trajectory is not None:
         try:
@@ -117,7 +145,8 @@ def setup(ctx: ServiceContext) -> None:
         c = copter
         return {"mavlink": cfg.mavlink, "client": transport.connected, "mode": c.mode.value, "armed": c.armed,
                 "landed_state": c.landed_state.value, "position_ned": [round(v, 3) for v in c.pos],
-                "has_position": c.has_position,
+                "has_position": c.has_position, "gcs_failsafe": c.gcs_failsafe,
+                "fence_breached": sorted(k.name for k in c.fence_breached), "fence_breaches": c.fence_breach_count,
                 "velocity_target": ([round(v, 3) for v in (c.velocity_target.north, c.velocity_target.east,
                                                             c.velocity_target.down)]
                                     if c.velocity_target is not None else None), "mavlink_stats": vars(endpoint.stats),
@@ -144,6 +173,6 @@ def setup(ctx: ServiceContext) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     cfg = load(SimConfig, argv, "omnirace sim",
-               "A simulated ArduCopter 4.7 (point-mass quadrotor, ArduCopter's modes, ACKs and timeouts) serving "
-               "MAVLink 2 like SITL's serial0. Point flightlink at it with --link.")
+               "A simulated ArduCopter 4.7 (point-mass quadrotor; ArduCopter's modes, ACKs, timeouts, parameters, GCS "
+               "failsafe and fences) serving MAVLink 2 like SITL's serial0. Point flightlink at it with --link.")
     return run_service("sim", cfg, cfg.bus, setup)
