@@ -8,6 +8,40 @@ launchers. Names and defaults are ArduCopter 4.7's (`../shared/data/ardupilot/pa
 from __future__ import annotations
 
 import enum
+import os
+from pathlib import Path
+
+from common import credentials
+
+SIGNING_KEY_FILE = "mavlink-signing.key"
+
+
+def signing_key_file() -> Path:
+    """Where `omnirace autopilot signing` keeps the MAVLink 2 signing key it gave the autopilot (64 hex digits,
+    readable by this user only), for flightlink and the launchers."""
+    return credentials.config_dir() / SIGNING_KEY_FILE
+
+
+def signing_key(explicit: str = "") -> str:
+    """The signing key to use: an explicit one, else the stored one, else "" (unsigned). Raises
+    credentials.CredentialsError for a stored key file that others can read."""
+    if explicit:
+        return explicit
+    path = signing_key_file()
+    if not path.exists():
+        return ""
+    return credentials.read_private(path).strip()
+
+
+def stored_signing_env() -> dict[str, str]:
+    """The environment that gives a simulated copter and its flightlink the stored signing key, so that a
+    launcher's sim speaks signed with a flightlink that signs by default. Empty without a stored key, or when
+    OMNIRACE_SIGNING_KEY already chooses one. Raises credentials.CredentialsError like `signing_key`."""
+    if os.environ.get("OMNIRACE_SIGNING_KEY"):
+        return {}
+    key = signing_key()
+    # the environment, not argv: other users can read a command line
+    return {"OMNIRACE_SIGNING_KEY": key} if key else {}
 
 
 class GcsFailsafe(enum.IntEnum):

@@ -78,7 +78,7 @@ def _frame_arrays() -> tuple[np.ndarray, np.ndarray]:
 
 
 def _child(ns: argparse.Namespace) -> int:
-    cfg = BusConfig(vehicle="bench", port_base=ns.port_base)
+    cfg = BusConfig.of_this_user(vehicle="bench", port_base=ns.port_base)
     color, depth = _frame_arrays()
     make = (lambda i: sample_hand(i)) if ns.kind == "hand" else (lambda i: sample_frame(i, color, depth))
     if ns.transport == "zenoh":
@@ -156,7 +156,7 @@ def _spawn(args: list[str]) -> subprocess.Popen:
 
 def _zenoh_run(kind: str, n: int, rate: float, seconds: float) -> tuple[list[float], int]:
     base = find_free_port_base()
-    cfg = BusConfig(vehicle="bench", port_base=base)
+    cfg = BusConfig.of_this_user(vehicle="bench", port_base=base)
     lat: list[float] = []
     count = [0]
     done = threading.Event()

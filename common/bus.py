@@ -4,13 +4,20 @@ Embedded default (no router, no multicast): every process is a peer on loopback.
 fixed port (`port_base` + its slot) and connects to all the others' ports, retrying quickly, so processes can
 start in any order and a restarted one rejoins within a second. `--connect tcp/HOST:7447` makes the process a
 client of a router instead; `--zenoh-config FILE` (json5) passes a full Zenoh configuration through.
+
+Every session authenticates (Zenoh's user/password authentication) with the user's mesh secret: a process that
+does not hold it gets no link to the mesh, so it can neither see the traffic nor command the vehicle. In peer mode
+each node also accepts links only from holders of the secret (a dictionary file next to it); a router's dictionary
+must hold `user` and the secret.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import logging
+import os
 import random
 import socket
 import threading
@@ -22,8 +29,9 @@ from typing import Any
 
 import zenoh
 
-from common.config import ConfigError, option
-from common.keys import STREAMS, Congestion, Keys, Priority, QoS, Stream, check_vehicle
+from common import credentials
+from common.config import ConfigError, env_name, from_namespace, option
+from common.keys import STREAMS, Congestion, Keys, Priority, QoS, Stream, check_vehicle, wrong_sender
 from common.messages import Header, Message, decode, encode
 
 log = logging.getLogger("omnirace.bus")
@@ -50,7 +58,13 @@ class BusConfig:
     connect: tuple[str, ...] = option((), "router endpoint(s), e.g. tcp/192.168.1.10:7447: run as a Zenoh client; "
                                           "empty = embedded peer mode on loopback")
     listen: tuple[str, ...] = option((), "extra endpoint(s) to listen on (peer mode), e.g. tcp/0.0.0.0:7460")
-    zenoh_config: Path | None = option(None, "a Zenoh json5 configuration file, passed through as it is")
+    zenoh_config: Path | None = option(None, "a Zenoh json5 configuration file, passed through as it is "
+                                             "(its own authentication: --user and --secret-file are not used)")
+    user: str = option("omnirace", "the Zenoh user this process authenticates as (to the mesh, or to the router)")
+    secret_file: Path | None = option(None, "the file holding the mesh's secret (the Zenoh password), readable by "
+                                            "this user only; created at random on first use "
+                                            f"(none = $XDG_CONFIG_HOME/{credentials.APP_DIR}/{credentials.SECRET_NAME}"
+                                            f", else ~/.config/{credentials.APP_DIR}/{credentials.SECRET_NAME})")
     port_base: int = option(DEFAULT_PORT_BASE, "first loopback port of the embedded peer mesh (one port per service)")
     lease_s: float = option(2.0, "Zenoh transport lease in seconds: a hung process's liveliness goes after this")
     max_clock_skew: float = option(0.25, "seconds a received message may be dated ahead of this machine's clock "
@@ -72,6 +86,25 @@ class BusConfig:
             raise ConfigError(f"--lease-s {self.lease_s} must be between 0.5 and 60")
         if not 0.0 <= self.max_clock_skew <= 60:
             raise ConfigError(f"--max-clock-skew {self.max_clock_skew} must be between 0 and 60 seconds")
+        if not self.user or any(c.isspace() or c in ":/" for c in self.user):
+            raise ConfigError(f"--user {self.user!r} must be a non-empty name without spaces, ':' or '/'")
+        if self.zenoh_config is None:
+            self.secret()  # created on first use; a secret others can read is refused here, in one line
+
+    @classmethod
+    def of_this_user(cls, **fields: Any) -> BusConfig:
+        """A configuration made in code (tests, benches, the demo) for processes it starts: `fields`, with the
+        credentials from OMNIRACE_USER / OMNIRACE_SECRET_FILE, as those child processes will read them."""
+        names = [env_name(n) for n in ("user", "secret_file")]
+        return dataclasses.replace(from_namespace(cls, None, {k: os.environ[k] for k in names if k in os.environ}),
+                                   **fields)
+
+    def secret(self) -> str:
+        """The mesh secret this process authenticates with (created on first use)."""
+        try:
+            return credentials.ensure_secret(self.secret_file)
+        except (credentials.CredentialsError, OSError) as e:
+            raise ConfigError(f"--secret-file: {e}") from None
 
     @property
     def keys(self) -> Keys:
@@ -100,30 +133,77 @@ def _free_tool_endpoint(cfg: BusConfig) -> str:
 def zenoh_config(cfg: BusConfig, node: str | None) -> zenoh.Config:
     """The Zenoh configuration for one process; `node` names its slot in the embedded mesh (None: a tool)."""
     conf = zenoh.Config.from_file(str(cfg.zenoh_config)) if cfg.zenoh_config is not None else zenoh.Config()
-
-    def put(path: str, value: Any) -> None:
+    for path, value in _settings(cfg, node, listening=True).items():
         conf.insert_json5(path, json.dumps(value))
-
-    if cfg.zenoh_config is None:
-        put("scouting/multicast/enabled", False)
-        put("transport/link/tx/lease", int(cfg.lease_s * 1000))
-        put("connect/retry", {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5})
-    if cfg.connect:
-        put("mode", "client")
-        put("connect/endpoints", list(cfg.connect))
-        # A client keeps trying its router instead of giving up at start (services may start before it).
-        put("connect/timeout_ms", {"router": -1, "peer": -1, "client": -1})
-        put("connect/exit_on_failure", {"router": False, "peer": False, "client": False})
-    elif cfg.zenoh_config is None:
-        put("mode", "peer")
-        mesh = cfg.mesh_endpoints()
-        mine = mesh[NODE_SLOTS.index(node)] if node in NODE_SLOTS else _free_tool_endpoint(cfg)
-        put("listen/endpoints", [mine, *cfg.listen])
-        put("connect/endpoints", [ep for ep in mesh if ep != mine])
-        put("connect/exit_on_failure", {"router": False, "peer": False, "client": False})
-    elif cfg.listen:
-        put("listen/endpoints", list(cfg.listen))
     return conf
+
+
+def external_tool_config(cfg: BusConfig) -> dict[str, Any]:
+    """A Zenoh configuration (as json) for a tool of another project, such as the `zenoh` CLI, on this mesh.
+
+    It connects like one of our tools and authenticates the same way, but listens nowhere: it is saved to a file
+    and used later, when the tool slot it would have taken may be in use.
+    """
+    if cfg.zenoh_config is not None:
+        raise ConfigError(f"--zenoh-config {cfg.zenoh_config}: give that file to the tool itself")
+    nested: dict[str, Any] = {}
+    for path, value in _settings(cfg, None, listening=False).items():
+        *parents, leaf = path.split("/")
+        node = nested
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return nested
+
+
+def _settings(cfg: BusConfig, node: str | None, listening: bool) -> dict[str, Any]:
+    """Zenoh configuration path -> value, on top of Zenoh's defaults or of the --zenoh-config file."""
+    out: dict[str, Any] = {}
+    if cfg.zenoh_config is None:
+        out["scouting/multicast/enabled"] = False
+        # A client only proves who it is to its router; a peer that listens also checks who links to it.
+        if cfg.connect or not listening:
+            out["transport/auth/usrpwd"] = {"user": cfg.user, "password": cfg.secret()}
+        else:
+            out["transport/auth/usrpwd"] = mesh_auth(cfg)
+        out["transport/link/tx/lease"] = int(cfg.lease_s * 1000)
+        out["connect/retry"] = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}
+    if cfg.connect:
+        out["mode"] = "client"
+        out["connect/endpoints"] = list(cfg.connect)
+        # A client keeps trying its router instead of giving up at start (services may start before it).
+        out["connect/timeout_ms"] = {"router": -1, "peer": -1, "client": -1}
+        out["connect/exit_on_failure"] = {"router": False, "peer": False, "client": False}
+    elif cfg.zenoh_config is None:
+        out["mode"] = "peer"
+        mesh = cfg.mesh_endpoints()
+        if listening:
+            mine = mesh[NODE_SLOTS.index(node)] if node in NODE_SLOTS else _free_tool_endpoint(cfg)
+            out["listen/endpoints"] = [mine, *cfg.listen]
+        else:
+            mine = ""
+            out["listen/endpoints"] = []
+        out["connect/endpoints"] = [ep for ep in mesh if ep != mine]
+        out["connect/exit_on_failure"] = {"router": False, "peer": False, "client": False}
+    elif cfg.listen:
+        out["listen/endpoints"] = list(cfg.listen)
+    return out
+
+
+def mesh_auth(cfg: BusConfig) -> dict[str, str]:
+    """`transport/auth/usrpwd` for a node that accepts links (a peer, or `omnirace router`): its own identity and
+    the dictionary of who may link to it, which holds only `user` with this user's secret."""
+    secret = cfg.secret()
+    return {"user": cfg.user, "password": secret, "dictionary_file": str(_dictionary(cfg, secret))}
+
+
+def _dictionary(cfg: BusConfig, secret: str) -> Path:
+    """The `user:password` file Zenoh checks incoming links against, derived from the secret (and kept in step)."""
+    secret_file = cfg.secret_file if cfg.secret_file is not None else credentials.default_secret_file()
+    try:
+        return credentials.ensure_dictionary(secret_file, cfg.user, secret)
+    except (credentials.CredentialsError, OSError) as e:
+        raise ConfigError(f"--secret-file: the dictionary next to it: {e}") from None
 
 
 def _ephemeral_ports() -> tuple[int, int]:
@@ -320,9 +400,10 @@ class Bus:
         self._subs: list[Any] = []
         self.closing = False  # set by the runtime before it closes the session: workers may end from then on
 
-    def publisher(self, stream: Stream) -> Publisher:
+    def publisher(self, stream: Stream, sender: str = "") -> Publisher:
+        """`sender`: who publishes, for a stream with one key per sender (Command: its source)."""
         spec = STREAMS[stream]
-        return Publisher(self.session, self.keys.stream(stream), spec.payload, spec.qos, self.counters)
+        return Publisher(self.session, self.keys.publication(stream, sender), spec.payload, spec.qos, self.counters)
 
     def subscribe(self, stream: Stream, handler: Callable[[Any], None], *, name: str | None = None) -> None:
         """Decode each sample of `stream` and call `handler(msg)` on a worker thread.
@@ -335,9 +416,12 @@ class Bus:
         channel = zenoh.handlers.RingChannel(1) if spec.qos.latest_only else zenoh.handlers.FifoChannel(64)
         sub = self.session.declare_subscriber(key, channel)
         self._subs.append(sub)
-        self._start_worker(name or f"sub-{stream.value}", sub.handler, key, spec.payload, handler)
+        self._start_worker(name or f"sub-{stream.value}", sub.handler, key, spec.payload, handler,
+                           per_sender=bool(spec.sender_field))
 
-    def _start_worker(self, name: str, channel: Any, key: str, msg_type: type[Message], handler: Callable) -> None:
+    def _start_worker(self, name: str, channel: Any, key: str, msg_type: type[Message], handler: Callable,
+                      per_sender: bool = False) -> None:
+        """`per_sender`: the stream has one key per sender, so each sample's key must match who it claims to be."""
         counters, logger, skew = self.counters, self.log, self.cfg.max_clock_skew
 
         def loop() -> None:
@@ -353,6 +437,8 @@ class Bus:
                 try:
                     msg = decode(sample.payload.to_bytes(), msg_type)
                     why = untimely(msg.header, time.time(), skew)
+                    if per_sender and not why:
+                        why = wrong_sender(str(sample.key_expr), msg)
                 except Exception as e:  # decode raises MessageError only; anything else is still the payload's
                     counters.reject(logger, key, str(e) or type(e).__name__)
                     continue

@@ -20,8 +20,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from common.autopilot import sim_args
-from common.bus import BusConfig, schema_of, tool_session
+from common import credentials
+from common.autopilot import sim_args, stored_signing_env
+from common.bus import BusConfig, external_tool_config, schema_of, tool_session
 from common.config import ConfigError, add_arguments, from_namespace
 from common.keys import Keys, key_table, payload_for_key
 from common.messages import (
@@ -240,6 +241,32 @@ def cmd_schemas(argv: list[str]) -> int:
     return 0
 
 
+def cmd_zenoh_config(argv: list[str]) -> int:
+    p = _bus_parser("omnirace zenoh-config", "Write a Zenoh configuration with this user's mesh credentials, for "
+                    "the `zenoh` CLI or another Zenoh tool, and print its path: "
+                    "zenoh --config \"$(omnirace zenoh-config)\" subscribe -k 'omnirace/**' --decoder msgpack")
+    p.add_argument("--out", type=Path, default=None, help="where to write it, readable by this user only (default: "
+                   "zenoh-<vehicle>.json5 in the omnirace config directory); - prints it instead (it holds the secret)")
+    ns = p.parse_args(argv)
+    cfg = _bus_config(p, ns)
+    try:
+        text = json.dumps(external_tool_config(cfg), indent=2) + "\n"
+    except ConfigError as e:
+        p.exit(2, f"{p.prog}: {e}\n")
+    if ns.out is not None and str(ns.out) == "-":
+        sys.stdout.write(text)
+        return 0
+    out = ns.out if ns.out is not None else credentials.config_dir() / f"zenoh-{cfg.vehicle}.json5"
+    if out.suffix not in (".json5", ".json"):
+        p.exit(2, f"{p.prog}: --out {out}: Zenoh reads only files named .json5 or .json\n")
+    try:
+        credentials.replace_private(out, text)
+    except OSError as e:
+        p.exit(1, f"{p.prog}: cannot write {out}: {e.strerror}\n")
+    print(out)
+    return 0
+
+
 # ---------------------------------------------------------------------------------------------------------
 # run: the launcher
 
@@ -314,10 +341,18 @@ def cmd_run(argv: list[str]) -> int:
         env["OMNIRACE_CONNECT"] = ",".join(cfg.connect)
     if cfg.zenoh_config:
         env["OMNIRACE_ZENOH_CONFIG"] = str(cfg.zenoh_config)
+    env["OMNIRACE_USER"] = cfg.user
+    if cfg.secret_file is not None:
+        env["OMNIRACE_SECRET_FILE"] = str(cfg.secret_file)
     extra: dict[str, list[str]] = {name: [] for name in SERVICES}
     if ns.link:
         extra["flightlink"] += ["--link", ns.link]
     extra["sim"] += sim_args()  # the simulated copter as `omnirace autopilot setup` leaves a real one
+    if "sim" in wanted and not ns.link:
+        try:
+            env.update(stored_signing_env())  # ... holding the key `omnirace autopilot signing` stored
+        except credentials.CredentialsError as e:
+            p.exit(1, f"omnirace run: signing key: {e}\n")
     if ns.source:
         extra["capture"] += ["--source", ns.source]
     launcher = Launcher(width=max(map(len, SERVICES)))
@@ -361,6 +396,7 @@ def _usage() -> str:
            "spy": "print live messages as JSON lines (omnirace spy hand --count 5)",
            "status": "live services and their counters",
            "schemas": "generate schemas/ from the message structs (--write, --check)",
+           "zenoh-config": "write a config with the mesh's credentials for the zenoh CLI; prints its path",
            "bench": "benchmarks that print figures: " + ", ".join(BENCHES)}
     for word, text in own.items():
         lines.append(f"  {word:<11} {text}")
@@ -376,7 +412,8 @@ def cmd_bench(argv: list[str]) -> int:
     return _call(BENCHES[argv[0]][0], argv[1:])
 
 
-OWN = {"run": cmd_run, "spy": cmd_spy, "status": cmd_status, "schemas": cmd_schemas, "bench": cmd_bench}
+OWN = {"run": cmd_run, "spy": cmd_spy, "status": cmd_status, "schemas": cmd_schemas, "bench": cmd_bench,
+       "zenoh-config": cmd_zenoh_config}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -55,6 +55,10 @@ class StreamSpec:
     payload: type[Message]
     qos: QoS
     behaviour: str
+    # The payload field that names its sender, for a stream published on one key per sender
+    # (omnirace/<vehicle>/<stream>/<sender>): the router's access rules can then let each identity put on its own
+    # key only, and a receiver refuses a payload that claims another sender than its key. "" = one key for all.
+    sender_field: str = ""
 
 
 STREAMS: dict[Stream, StreamSpec] = {
@@ -67,7 +71,9 @@ STREAMS: dict[Stream, StreamSpec] = {
             Stream.COMMAND,
             Command,
             CONTROL,
-            "reliable, BLOCK, high priority; published at a steady rate (>= 20 Hz) even when nothing changes, so silence means failure",
+            "reliable, BLOCK, high priority; published at a steady rate (>= 20 Hz) even when nothing changes, so silence "
+            "means failure; one key per source, and a Command whose `source` is not its key's last chunk is refused",
+            sender_field="source",
         ),
         StreamSpec(Stream.TELEMETRY, Telemetry, LATEST_ONLY, "latest-only, >= 10 Hz"),
     )
@@ -102,7 +108,24 @@ class Keys:
         return f"{ROOT}/{self.vehicle}"
 
     def stream(self, stream: Stream) -> str:
-        return f"{self.prefix}/{Stream(stream).value}"
+        """What a subscriber of the whole stream declares: for a stream with one key per sender, every sender's."""
+        base = f"{self.prefix}/{Stream(stream).value}"
+        return f"{base}/*" if STREAMS[Stream(stream)].sender_field else base
+
+    def publication(self, stream: Stream, sender: str = "") -> str:
+        """The key a publisher puts on: a stream with one key per sender needs the sender's name, others ignore it."""
+        if not STREAMS[Stream(stream)].sender_field:
+            return self.stream(stream)
+        if not sender:
+            raise ValueError(f"the {Stream(stream).value} stream has one key per sender: name the sender")
+        return f"{self.prefix}/{Stream(stream).value}/{check_service(str(sender))}"
+
+    def key_for(self, msg: Message) -> str:
+        """The key `msg` is published on: its stream's, and for a stream with one key per sender, its sender's."""
+        spec = next((sp for sp in STREAMS.values() if isinstance(msg, sp.payload)), None)
+        if spec is None:
+            raise ValueError(f"{type(msg).__name__} is not the payload of a stream")
+        return self.publication(spec.stream, str(getattr(msg, spec.sender_field)) if spec.sender_field else "")
 
     def alive(self, service: str) -> str:
         return f"{self.prefix}/alive/{check_service(service)}"
@@ -123,9 +146,14 @@ class Keys:
         return f"{self.prefix}/**"
 
     def resolve(self, expr: str) -> str:
-        """A key expression from a user: `hand`, `**`, `status/*` are relative to this vehicle; a full
-        `omnirace/...` expression (or Zenoh's admin space `@/...`) passes through."""
-        return expr if expr.startswith(f"{ROOT}/") or expr.startswith("@") else f"{self.prefix}/{expr}"
+        """A key expression from a user: `hand`, `**`, `status/*` are relative to this vehicle (a stream's name means
+        the whole stream, every sender of it); a full `omnirace/...` expression (or Zenoh's admin space `@/...`)
+        passes through."""
+        if expr.startswith(f"{ROOT}/") or expr.startswith("@"):
+            return expr
+        if expr in Stream.__members__.values():
+            return self.stream(Stream(expr))
+        return f"{self.prefix}/{expr}"
 
     def retarget(self, key: str) -> str:
         """The same key for this vehicle: omnirace/<any>/rest -> omnirace/<vehicle>/rest."""
@@ -137,22 +165,48 @@ class Keys:
     def parse(self, key: str) -> tuple[str, str | None]:
         """('stream'|'alive'|'status'|'other', stream or service name) for a key of this vehicle."""
         parts = key.split("/")
-        if len(parts) >= 3 and parts[0] == ROOT:
-            if len(parts) == 3 and parts[2] in Stream.__members__.values():
-                return "stream", parts[2]
-            if len(parts) == 4 and parts[2] in ("alive", "status"):
-                return parts[2], parts[3]
+        stream = stream_of(key)
+        if stream is not None:
+            return "stream", stream.value
+        if len(parts) == 4 and parts[0] == ROOT and parts[2] in ("alive", "status"):
+            return parts[2], parts[3]
         return "other", None
+
+
+def stream_of(key: str) -> Stream | None:
+    """The stream a concrete key of any vehicle belongs to: omnirace/<v>/hand, omnirace/<v>/command/<sender>."""
+    parts = key.split("/")
+    if len(parts) not in (3, 4) or parts[0] != ROOT or parts[2] not in Stream.__members__.values():
+        return None
+    stream = Stream(parts[2])
+    per_sender = bool(STREAMS[stream].sender_field)
+    if len(parts) != (4 if per_sender else 3) or (per_sender and "*" in parts[3]):
+        return None
+    return stream
+
+
+def wrong_sender(key: str, msg: Message) -> str:
+    """Why `msg` may not be believed on `key` ("" when it may): it claims another sender than the key names.
+
+    The router lets each identity put on its own sender key only, so the key is the proof of who sent it; a
+    payload claiming someone else is an impostor, or a key published from the wrong process.
+    """
+    stream = stream_of(key)
+    if stream is None or not (field := STREAMS[stream].sender_field):
+        return ""
+    claimed = str(getattr(msg, field, ""))
+    sender = key.rsplit("/", 1)[-1]
+    if claimed != sender:
+        return f"{field} {claimed[:32]!r} published on the key of {sender!r}"
+    return ""
 
 
 def payload_for_key(key: str) -> type[Message] | None:
     """The payload type a key carries, for any vehicle (used by inspection tools)."""
+    stream = stream_of(key)
+    if stream is not None:
+        return STREAMS[stream].payload
     parts = key.split("/")
-    if len(parts) == 3 and parts[0] == ROOT:
-        try:
-            return STREAMS[Stream(parts[2])].payload
-        except ValueError:
-            return None
     if len(parts) == 4 and parts[0] == ROOT and parts[2] == "status":
         return ServiceStatus
     return None
@@ -161,7 +215,8 @@ def payload_for_key(key: str) -> type[Message] | None:
 def key_table() -> list[tuple[str, str, str]]:
     """(key template, payload, behaviour) rows of ARCHITECTURE §2, for documentation."""
     prefix = f"{ROOT}/<vehicle>"
-    rows = [(f"{prefix}/{s.stream.value}", s.payload.SCHEMA, s.behaviour) for s in STREAMS.values()]
+    rows = [(f"{prefix}/{s.stream.value}" + (f"/<{s.sender_field}>" if s.sender_field else ""), s.payload.SCHEMA,
+             s.behaviour) for s in STREAMS.values()]
     rows.append((f"{prefix}/alive/<service>", "liveliness token",
                  "a dead process disappears in milliseconds (kill -9), a hung one after the lease"))
     rows.append((f"{prefix}/status/<service>", "queryable -> ServiceStatus", "on demand"))

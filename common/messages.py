@@ -113,6 +113,7 @@ class DepthSource(enum.StrEnum):
 class CommandSource(enum.StrEnum):
     ARBITER = "arbiter"
     CONSOLE = "console"
+    GROUND_STATION = "ground_station"  # flightlink's own Commands for what a forwarded ground station asked
 
 
 class Action(enum.StrEnum):

@@ -13,6 +13,7 @@ from collections.abc import Iterator
 
 import zenoh
 
+from common.autopilot import stored_signing_env
 from common.bus import BusConfig, find_free_port_base, open_session
 
 
@@ -85,6 +86,7 @@ def service_env(port_base: int, vehicle: str, log_level: str | None = None, **ex
     """The environment of a service on a private embedded mesh (its own ports and vehicle id)."""
     env = dict(os.environ)
     env.update({"OMNIRACE_PORT_BASE": str(port_base), "OMNIRACE_VEHICLE": vehicle, "PYTHONUNBUFFERED": "1"})
+    env.update(stored_signing_env())  # the mesh's sim and flightlink sign alike
     if log_level:
         env["OMNIRACE_LOG_LEVEL"] = log_level
     env.update(extra)
@@ -120,7 +122,7 @@ class LocalMesh:
         self.vehicle = vehicle
         self.log_level = log_level
         self.cwd = cwd
-        self.cfg = BusConfig(vehicle=vehicle, port_base=self.port_base)
+        self.cfg = BusConfig.of_this_user(vehicle=vehicle, port_base=self.port_base)
         self.procs: list[ServiceProcess] = []
 
     def env(self, **extra: str) -> dict[str, str]:

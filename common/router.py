@@ -15,6 +15,8 @@ from pathlib import Path
 
 import zenoh
 
+from common.bus import BusConfig, mesh_auth
+from common.config import ConfigError, from_namespace
 from common.service import setup_logging
 
 log = logging.getLogger("omnirace.router")
@@ -23,7 +25,9 @@ log = logging.getLogger("omnirace.router")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="omnirace router", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", type=Path, help="a router json5 configuration (e.g. deploy/zenoh/router.json5)")
+    p.add_argument("--config", type=Path, help="a router json5 configuration (e.g. deploy/zenoh/router.json5); "
+                   "without one, only holders of this user's mesh secret may connect (OMNIRACE_SECRET_FILE, "
+                   "OMNIRACE_USER)")
     p.add_argument("--listen", action="append", help="endpoint(s) to listen on (default tcp/0.0.0.0:7447)")
     ns = p.parse_args(argv)
     setup_logging()
@@ -36,6 +40,12 @@ def main(argv: list[str] | None = None) -> int:
         conf.insert_json5("listen/endpoints", json.dumps(ns.listen or ["tcp/0.0.0.0:7447"]))
     if ns.config is None:
         conf.insert_json5("scouting/multicast/enabled", "false")
+        # Without a configuration of its own the router admits only this user's processes (their mesh secret).
+        try:
+            bus_cfg = from_namespace(BusConfig)
+            conf.insert_json5("transport/auth/usrpwd", json.dumps(mesh_auth(bus_cfg)))
+        except ConfigError as e:
+            p.exit(2, f"omnirace router: bad config: {e}\n")
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())

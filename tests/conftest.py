@@ -1,11 +1,21 @@
 from __future__ import annotations
 
+import atexit
+import os
+import shutil
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
-from tests.support import SHARED, Mesh
+# The tests' processes get a configuration directory of their own (a fresh mesh secret, no stored MAVLink
+# signing key): a developer's ~/.config/omnirace must neither change what the tests fly nor be written by them.
+# Set at import, before any test starts a process, so that every child inherits it.
+os.environ["XDG_CONFIG_HOME"] = tempfile.mkdtemp(prefix="omnirace-tests-config-")
+atexit.register(shutil.rmtree, os.environ["XDG_CONFIG_HOME"], True)
+
+from tests.support import SHARED, Mesh  # noqa: E402
 
 
 @pytest.fixture

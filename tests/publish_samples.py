@@ -7,7 +7,7 @@ import threading
 
 from common.bus import Bus, BusConfig, open_session
 from common.keys import STREAMS
-from common.messages import Message
+from common.messages import CommandSource, Message
 from tests.samples import samples
 
 
@@ -15,7 +15,8 @@ def main() -> int:
     cfg = BusConfig(vehicle=sys.argv[1], port_base=int(sys.argv[2]))
     with open_session(cfg, "capture") as session:
         bus = Bus(session, cfg)
-        pubs = {spec.payload: bus.publisher(spec.stream) for spec in STREAMS.values()}
+        # the sample Command is the arbiter's: it goes on the arbiter's command key
+        pubs = {spec.payload: bus.publisher(spec.stream, CommandSource.ARBITER) for spec in STREAMS.values()}
         for pub in pubs.values():
             if not pub.wait_matched(20):
                 sys.stderr.write(f"nobody subscribed to {pub.key}\n")

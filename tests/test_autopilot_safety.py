@@ -98,3 +98,16 @@ def test_the_simulated_copter_of_the_launchers_starts_with_the_recommended_fails
     assert sim_args() == ["--param", "FS_GCS_ENABLE=5", "--param", "FS_GCS_TIMEOUT=3"]
     assert safety.arm_refusal({"MAV_GCS_SYSID": 255.0, "FS_GCS_ENABLE": float(sim_args()[1].split("=")[1])},
                               255, LINK) == ""
+
+
+def test_launchers_hand_the_stored_signing_key_to_their_sim_and_flightlink(tmp_path, monkeypatch):
+    from common import autopilot, credentials
+
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path))
+    monkeypatch.delenv("OMNIRACE_SIGNING_KEY", raising=False)
+    assert autopilot.stored_signing_env() == {}, "no stored key: the sim and flightlink stay unsigned"
+    key = "ab" * 32
+    assert credentials.create_private(autopilot.signing_key_file(), key + "\n")
+    assert autopilot.stored_signing_env() == {"OMNIRACE_SIGNING_KEY": key}
+    monkeypatch.setenv("OMNIRACE_SIGNING_KEY", "chosen")
+    assert autopilot.stored_signing_env() == {}, "an explicit key in the environment wins"

@@ -6,6 +6,7 @@ import json
 import os
 import random
 import signal
+import stat
 import subprocess
 import sys
 import threading
@@ -50,7 +51,7 @@ def test_every_stream_message_crosses_two_processes_intact(mesh):
     assert child.returncode == 0
     for msg in expected:
         spec = next(sp for sp in STREAMS.values() if sp.payload is type(msg))
-        matches = [(k, p, sch) for k, p, sch in got if k == mesh.cfg.keys.stream(spec.stream)
+        matches = [(k, p, sch) for k, p, sch in got if k == mesh.cfg.keys.key_for(msg)
                    and decode(p, spec.payload) == msg]
         assert matches, f"{type(msg).__name__} did not arrive intact"
         assert matches[0][2] == type(msg).SCHEMA  # encoding application/msgpack;<Schema>
@@ -196,14 +197,18 @@ def test_spy_times_out_with_nonzero_exit_when_count_not_reached(mesh):
     assert out.returncode == 1 and out.stdout == ""
 
 
-def test_zenoh_cli_prints_readable_json_with_our_decoder(mesh):
+def test_zenoh_cli_prints_readable_json_with_our_decoder(mesh, tmp_path):
+    """As documented: zenoh --config "$(omnirace zenoh-config)" subscribe -k 'omnirace/**' --decoder msgpack."""
     zenoh_cli = os.path.join(os.path.dirname(sys.executable), "zenoh")
     if not os.path.exists(zenoh_cli):
         pytest.skip("zenoh-cli is not installed (it is a test dependency: pip install -e '.[test]')")
     mesh.start("echo", module=ECHO)
-    endpoint = mesh.cfg.mesh_endpoints()[2]  # the echo service holds the gesture slot
-    sub = subprocess.Popen([zenoh_cli, "--connect", endpoint, "--cfg", "scouting/multicast/enabled:false",
-                            "subscribe", "-k", "omnirace/**", "--decoder", "msgpack"],
+    made = subprocess.run([sys.executable, "-m", "common.cli", "zenoh-config", "--out", str(tmp_path / "zenoh.json5")],
+                          env=mesh.env(), cwd=REPO, capture_output=True, text=True, timeout=30)
+    assert made.returncode == 0, made.stderr
+    config = made.stdout.strip()
+    assert stat.S_IMODE(os.stat(config).st_mode) == 0o600  # it holds the mesh's secret
+    sub = subprocess.Popen([zenoh_cli, "--config", config, "subscribe", "-k", "omnirace/**", "--decoder", "msgpack"],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         with mesh.session() as s:
@@ -265,6 +270,21 @@ def test_zenoh_configuration_modes():
     client = zenoh_config(BusConfig(connect=("tcp/10.1.2.3:7447",)), "arbiter")
     assert json.loads(client.get_json("mode")) == "client"
     assert json.loads(client.get_json("connect/endpoints")) == ["tcp/10.1.2.3:7447"]
+
+
+def test_every_embedded_session_authenticates_and_a_zenoh_config_file_stays_a_pass_through(tmp_path):
+    secret_file = tmp_path / "mesh-secret"
+    for cfg, node in ((BusConfig(port_base=9100, secret_file=secret_file), "arbiter"),
+                      (BusConfig(port_base=9100, secret_file=secret_file), None),
+                      (BusConfig(connect=("tcp/10.1.2.3:7447",), secret_file=secret_file), None)):
+        auth = json.loads(zenoh_config(cfg, node).get_json("transport/auth/usrpwd"))
+        assert auth["user"] == "omnirace" and auth["password"] == secret_file.read_text().strip(), (cfg, node)
+    own = tmp_path / "own.json5"
+    own.write_text('{ mode: "client", connect: { endpoints: ["tcp/10.9.9.9:7447"] } }')
+    passed = zenoh_config(BusConfig(zenoh_config=own, secret_file=tmp_path / "unused"), None)
+    assert json.loads(passed.get_json("transport/auth/usrpwd"))["password"] is None
+    assert json.loads(passed.get_json("connect/endpoints")) == ["tcp/10.9.9.9:7447"]
+    assert not (tmp_path / "unused").exists()
 
 
 def test_private_mesh_ports_avoid_the_ephemeral_range():

@@ -11,12 +11,14 @@ import shutil
 import subprocess
 import sys
 import threading
+from pathlib import Path
 
 import pytest
 import zenoh
 
 from common.cli import COMMANDS
 from common.config import env_name, leaf_fields
+from tests.secure_deployment import SHIPPED_CREDENTIALS, make_credentials
 from tests.support import REPO
 
 COMPOSE = REPO / "docker-compose.yml"
@@ -90,19 +92,68 @@ def test_zenoh_configs_load(name):
     assert mode == ("router" if name.startswith("router") else "client")
 
 
-def test_services_run_as_clients_of_a_router():
-    """The deployment's topology with a real router core (`omnirace router`, same json5 as zenohd) and clients."""
+def test_the_default_compose_publishes_only_on_loopback_and_no_rest_plugin():
+    for profiles in PROFILES:
+        services = compose_config(profiles)["services"]
+        published = [(name, p) for name, svc in services.items() for p in svc.get("ports", [])]
+        assert published, "nothing published: the check proves nothing"
+        for name, port in published:
+            assert port.get("host_ip") == "127.0.0.1", f"{name} publishes {port} beyond this host"
+        router = services["router"]
+        assert [p["target"] for p in router["ports"]] == [7447], router["ports"]
+        # zenohd starts a REST plugin (which accepts PUTs, past every login) on 8000 unless told not to
+        assert router["command"][-2:] == ["--rest-http-port", "none"], router["command"]
+
+
+def _router_file_and_mounts(services: dict) -> tuple[Path, dict[str, Path]]:
+    router = services["router"]
+    mounts = {v["target"]: Path(v["source"]) for v in router["volumes"]}
+    return mounts[router["command"][router["command"].index("-c") + 1]], mounts
+
+
+def test_the_default_router_requires_every_service_to_log_in_with_its_own_password():
+    services = compose_config("sim,camera")["services"]
+    router_file, mounts = _router_file_and_mounts(services)
+    conf = zenoh.Config.from_file(str(router_file))
+    assert json.loads(conf.get_json("plugins")) in ({}, None), "a plugin of the router bypasses the login"
+    dictionary = json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file"))
+    assert mounts[dictionary] == SHIPPED_CREDENTIALS / "dictionary.txt"
+    for name, svc in services.items():
+        if not svc.get("image", "").startswith("omnirace/"):
+            continue
+        env = svc["environment"]
+        user = name.removesuffix("-realsense")
+        assert env["OMNIRACE_USER"] == user, name
+        secret = {v["target"]: v for v in svc["volumes"]}[env["OMNIRACE_SECRET_FILE"]]
+        assert Path(secret["source"]) == SHIPPED_CREDENTIALS / "passwords" / user and secret["read_only"], name
+
+
+def test_services_run_as_clients_of_a_router(tmp_path):
+    """The deployment's topology with a real router core (`omnirace router`, same json5 as zenohd) and clients
+    that log in as the compose services do; a process without a password gets no session."""
     from common.bus import BusConfig, find_free_port_base, open_session
     from tests.support import ServiceProcess, service_env
 
+    creds = make_credentials(tmp_path / "creds")
+    router_file, mounts = _router_file_and_mounts(compose_config("sim,camera")["services"])
+    conf = zenoh.Config.from_file(str(router_file))
+    dictionary = json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file"))
+    conf.insert_json5("transport/auth/usrpwd/dictionary_file",
+                      json.dumps(str(creds / mounts[dictionary].relative_to(SHIPPED_CREDENTIALS))))
+    (tmp_path / "router.json5").write_text(str(conf))
     port = find_free_port_base(1)
-    env = service_env(find_free_port_base(), "routed", OMNIRACE_CONNECT=f"tcp/127.0.0.1:{port}")
-    router = ServiceProcess("router", ["router", "--config", str(REPO / "deploy/zenoh/router.json5"),
-                                       "--listen", f"tcp/127.0.0.1:{port}"], env, module="common.cli")
+    endpoint = f"tcp/127.0.0.1:{port}"
+    login = {"OMNIRACE_CONNECT": endpoint, "OMNIRACE_USER": "observer",
+             "OMNIRACE_SECRET_FILE": str(creds / "passwords" / "observer")}
+    env = service_env(find_free_port_base(), "routed", **login)
+    router = ServiceProcess("router", ["router", "--config", str(tmp_path / "router.json5"), "--listen", endpoint],
+                            env, module="common.cli")
     echo = ServiceProcess("echo", [], env, module="tests.echo_service")
     try:
         alive = threading.Event()
-        with open_session(BusConfig(vehicle="routed", connect=(f"tcp/127.0.0.1:{port}",))) as client:
+        cfg = BusConfig(vehicle="routed", connect=(endpoint,), user="observer",
+                        secret_file=creds / "passwords" / "observer")
+        with open_session(cfg) as client:
             client.liveliness().declare_subscriber(
                 "omnirace/routed/alive/echo", lambda s: alive.set() if s.kind == zenoh.SampleKind.PUT else None,
                 history=True)
@@ -111,6 +162,16 @@ def test_services_run_as_clients_of_a_router():
                              capture_output=True, text=True, timeout=60)
         rows = [json.loads(line) for line in out.stdout.splitlines()]
         assert [r["service"] for r in rows] == ["echo"] and rows[0]["vehicle"] == "routed", out.stderr
+        # no password, or another user's: no session at all
+        for user, password in ((None, None), ("observer", "not-the-password")):
+            c = zenoh.Config()
+            c.insert_json5("mode", '"client"')
+            c.insert_json5("connect/endpoints", json.dumps([endpoint]))
+            c.insert_json5("connect/timeout_ms", json.dumps({"router": 1000, "peer": 1000, "client": 1000}))
+            if user:
+                c.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": password}))
+            with pytest.raises(zenoh.ZError, match="Unable to connect"):
+                zenoh.open(c)
     finally:
         echo.terminate()
         assert router.terminate() == 0, router.output

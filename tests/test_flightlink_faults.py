@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import math
 import signal
-import socket
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -225,19 +224,18 @@ def test_a_command_storm_is_written_at_the_rate_cap(mesh: Mesh) -> None:
 
 
 def test_another_ground_stations_loiter_is_not_fought(mesh: Mesh) -> None:
-    """A ground station (through flightlink's forwarding, as QGroundControl would) switches the flying vehicle
-    to LOITER: flightlink does not switch it back, does not land it when its own commands stop, and says why."""
+    """A ground station on the autopilot's other link (SITL's tcp:5762, as QGroundControl would be) switches the
+    flying vehicle to LOITER: flightlink does not switch it back, does not land it when its own commands stop, and
+    says why."""
     from pymavlink import mavutil
 
     mav = mavutil.mavlink
-    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    gcs.bind(("127.0.0.1", 0))
-    gcs.settimeout(5.0)
-    port = free_tcp_port()
-    mesh.start("sim", "--mavlink", f"tcp:127.0.0.1:{port}", "--position-estimate-s", "0", *sim_args())
-    mesh.start("flightlink", "--link", f"tcp:127.0.0.1:{port}", "--land-after", "1.5", "--console-hold", "0.5",
-               "--gcs-forward", f"udpout:127.0.0.1:{gcs.getsockname()[1]}")
-    parser = mav.MAVLink(None)
+    port, other_port = free_tcp_port(), free_tcp_port()
+    mesh.start("sim", "--mavlink", f"tcp:127.0.0.1:{port}", "--position-estimate-s", "0", *sim_args(),
+               "--second-mavlink", f"tcp:127.0.0.1:{other_port}")
+    mesh.start("flightlink", "--link", f"tcp:127.0.0.1:{port}", "--land-after", "1.5", "--console-hold", "0.5")
+    gcs = mavutil.mavlink_connection(f"tcp:127.0.0.1:{other_port}", source_system=254, source_component=190,
+                                     retries=0)
     try:
         with mesh.session() as s:
             pilot = Pilot(Bus(s, mesh.cfg), ARB)
@@ -245,17 +243,9 @@ def test_another_ground_stations_loiter_is_not_fought(mesh: Mesh) -> None:
             epoch = pilot.epoch
             stop = pilot.keep_streaming(Setpoint(forward=0.3))
             try:
-                flightlink_addr = None
-                deadline = time.monotonic() + 5
-                while flightlink_addr is None:
-                    assert time.monotonic() < deadline, "nothing forwarded to the ground station"
-                    data, addr = gcs.recvfrom(65535)
-                    if any(m.get_type() == "HEARTBEAT" for m in parser.parse_buffer(data) or []):
-                        flightlink_addr = addr
-                qgc = mav.MAVLink(None, srcSystem=255, srcComponent=190)
+                assert gcs.wait_heartbeat(timeout=5) is not None, "nothing from the autopilot's other link"
                 loiter = next(n for n, name in mavutil.mode_mapping_acm.items() if name == "LOITER")
-                gcs.sendto(qgc.command_long_encode(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, loiter, 0, 0, 0, 0, 0)
-                           .pack(qgc), flightlink_addr)
+                gcs.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, loiter, 0, 0, 0, 0, 0)
                 poll("the sim in LOITER", lambda: sim_state(s, mesh)["mode"] == "LOITER", 3)
                 t = pilot.until("the interruption reported", lambda t: "LOITER" in t.interruption, 2)
                 assert t.control_epoch != epoch and "set by another" in t.interruption, t.interruption

@@ -350,7 +350,7 @@ def test_telemetry_rate_and_following(mesh: Mesh) -> None:
 
 
 
-def test_ground_station_forwarding_both_ways(mesh: Mesh) -> None:
+def test_ground_station_forward_sends_telemetry_and_drops_what_comes_back(mesh: Mesh) -> None:
     from pymavlink import mavutil
 
     mav = mavutil.mavlink
@@ -378,9 +378,12 @@ def test_ground_station_forwarding_both_ways(mesh: Mesh) -> None:
             qgc = mav.MAVLink(None, srcSystem=255, srcComponent=190)
             packet = qgc.command_long_encode(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 5, 0, 0, 0, 0, 0).pack(qgc)
             gcs.sendto(packet, flightlink_addr)
-            ack, _ = receive("COMMAND_ACK", lambda m: m.command == mav.MAV_CMD_DO_SET_MODE)
-            assert ack.command == mav.MAV_CMD_DO_SET_MODE and ack.result == mav.MAV_RESULT_ACCEPTED
-            pilot.until("LOITER set from the ground station", lambda t: t.mode == "LOITER", 3)
+            # what the ground station sends is dropped by default (--gcs-commands takes its requests via the gate)
+            deadline = time.monotonic() + 5
+            while _status(s, mesh, "flightlink").details["mavlink"]["gcs_dropped"] < 1:
+                assert time.monotonic() < deadline, "flightlink never dropped the ground station's packet"
+                time.sleep(0.05)
+            assert _status(s, mesh, "sim").details["mode"] == "STABILIZE"
     except AssertionError:
         dump(mesh)
         raise

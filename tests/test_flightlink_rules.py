@@ -287,7 +287,7 @@ class _FakeBus:
     def __init__(self) -> None:
         self.subscribers = []
 
-    def publisher(self, stream):
+    def publisher(self, stream, sender=""):
         return self
 
     def put(self, msg) -> None:

@@ -94,7 +94,8 @@ def _matched_publisher(session: zenoh.Session, key: str, msg_type: type[Message]
 
 def feed(session: zenoh.Session, mesh: Mesh, proc: ServiceProcess, stream: Stream, payloads: list[Fuzzed]) -> dict:
     """Send each payload once the service has taken the previous one; the counts before and after."""
-    key = mesh.cfg.keys.stream(stream)
+    # fuzzed Commands go on the arbiter's key: the decodable ones claim to be the arbiter's
+    key = mesh.cfg.keys.publication(stream, CommandSource.ARBITER)
     pub = _matched_publisher(session, key, STREAMS[stream].payload)
     before = _status(session, mesh, proc.name)
     st = before
@@ -358,7 +359,7 @@ def test_flightlink_survives_fuzzed_commands_and_the_vehicle_stays_within_its_li
                       "--max-climb", str(max_climb), timeout=60)
     with mesh.session() as s:
         telemetry = Watch(s, mesh.cfg.keys.stream(Stream.TELEMETRY), Telemetry)
-        cmd_pub = _matched_publisher(s, mesh.cfg.keys.stream(Stream.COMMAND), Command)
+        cmd_pub = _matched_publisher(s, mesh.cfg.keys.publication(Stream.COMMAND, CommandSource.ARBITER), Command)
 
         # one sender, as the arbiter is: its session, a seq that rises with every publication, the vehicle's epoch
         session, seq = new_session_id(), itertools.count(1)
@@ -452,7 +453,7 @@ def test_flightlink_refuses_lying_and_hostile_commands_and_then_obeys_a_valid_on
 
     with mesh.session() as s:
         telemetry = Watch(s, mesh.cfg.keys.stream(Stream.TELEMETRY), Telemetry)
-        cmd_pub = _matched_publisher(s, mesh.cfg.keys.stream(Stream.COMMAND), Command)
+        cmd_pub = _matched_publisher(s, mesh.cfg.keys.publication(Stream.COMMAND, CommandSource.ARBITER), Command)
         connected = telemetry.expect(lambda t: t.link is LinkState.CONNECTED and t.has_position)
         _until(connected, lambda: cmd_pub.put(encode(command(Action.NONE, 0, 0))), 60,
                f"flightlink never connected to the sim:\n{proc.output[-3000:]}")

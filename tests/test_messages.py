@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 
 from common.cli import render_schemas
-from common.keys import STREAMS, Keys, Stream, payload_for_key
+from common.keys import STREAMS, Keys, Stream, payload_for_key, stream_of, wrong_sender
 from common.messages import (
     MESSAGE_TYPES,
     SCHEMA_VERSION,
+    Action,
     Array,
     Command,
     CommandSource,
@@ -26,6 +27,7 @@ from common.messages import (
     Telemetry,
     decode,
     encode,
+    new_header,
     to_builtins,
 )
 from tests.samples import samples
@@ -150,7 +152,10 @@ def test_keys_and_qos_follow_the_architecture():
         assert STREAMS[s].qos.latest_only and STREAMS[s].qos.congestion == "drop"
     cmd = STREAMS[Stream.COMMAND].qos
     assert cmd.reliable and cmd.congestion == "block" and not cmd.latest_only
-    assert payload_for_key("omnirace/x/command") is Command
+    assert keys.stream(Stream.COMMAND) == "omnirace/drone7/command/*"  # every source's key
+    assert keys.publication(Stream.COMMAND, "console") == "omnirace/drone7/command/console"
+    assert payload_for_key("omnirace/x/command/arbiter") is Command
+    assert payload_for_key("omnirace/x/command") is None  # not a key any Command is published on
     assert payload_for_key("omnirace/x/nothing") is None
     with pytest.raises(ValueError):
         Keys("bad/vehicle")
@@ -166,11 +171,25 @@ def test_schemas_directory_is_up_to_date():
     assert set(on_disk) == set(files), f"files in schemas/ not generated from the structs: {set(on_disk) - set(files)}"
 
 
+def test_a_command_is_believed_only_on_the_key_of_the_source_it_claims():
+    keys = Keys("d3")
+    console = Command(header=new_header("console", 1), source=CommandSource.CONSOLE, action=Action.LAND)
+    assert keys.key_for(console) == "omnirace/d3/command/console"
+    assert wrong_sender("omnirace/d3/command/console", console) == ""
+    assert "'console'" in wrong_sender("omnirace/d3/command/arbiter", console)  # the arbiter posing as the console
+    assert wrong_sender("omnirace/d3/hand", Hand(header=new_header("t", 1), detected=False)) == ""  # one key for every sender
+    assert stream_of("omnirace/d3/command/arbiter") is Stream.COMMAND
+    assert stream_of("omnirace/d3/command") is None and stream_of("omnirace/d3/command/*") is None
+    with pytest.raises(ValueError):
+        keys.publication(Stream.COMMAND)  # a per-source stream has no key without its source
+
+
 def test_user_key_expressions_resolve_relative_to_the_vehicle():
     keys = Keys("d2")
     assert keys.resolve("hand") == "omnirace/d2/hand"
     assert keys.resolve("**") == "omnirace/d2/**"
     assert keys.resolve("omnirace/*/command") == "omnirace/*/command"
+    assert keys.resolve("command") == "omnirace/d2/command/*"  # `spy command`, `record command`: every source
     assert keys.retarget("omnirace/d1/status/arbiter") == "omnirace/d2/status/arbiter"
     assert keys.retarget("other/d1/x") == "other/d1/x"
 

@@ -11,7 +11,7 @@ import msgspec
 import zenoh
 
 from common.bus import encoding_for
-from common.keys import STREAMS, Keys, Stream
+from common.keys import STREAMS, Keys, Stream, stream_of
 from common.messages import Action, Command, CommandSource, Hand, Header, Setpoint, decode, encode, new_header
 from common.record import CommandRewriter, Recorded, Recorder, read, read_messages
 from tests.fuzz import hostile_payloads
@@ -83,14 +83,14 @@ def test_the_recorder_survives_deep_huge_and_lying_payloads_on_every_key_and_kee
     sent: list[tuple[str, bytes]] = []
     for msg in samples():
         stream = next((spec.stream for spec in STREAMS.values() if spec.payload is type(msg)), None)
-        if stream is None or any(k == mesh.cfg.keys.stream(stream) for k, _ in sent):
+        if stream is None or any(k == mesh.cfg.keys.key_for(msg) for k, _ in sent):
             continue
-        key = mesh.cfg.keys.stream(stream)
+        key = mesh.cfg.keys.key_for(msg)
         fresh = msgspec.structs.replace(msg, header=new_header("test", 1))
         sent += [(key, p.data) for p in hostile_payloads(fresh)]
         sent.append((key, encode(msgspec.structs.replace(msg, header=Header(seq=2, capture_time=9e10)))))  # beyond
         # MCAP's nanoseconds as a publish time
-    assert {k.rsplit("/", 1)[-1] for k, _ in sent} == {"frame", "hand", "gesture", "command", "telemetry"}
+    assert {stream_of(k) for k, _ in sent} == {"frame", "hand", "gesture", "command", "telemetry"}
     valid = [(mesh.cfg.keys.stream(Stream.HAND), encode(Hand(header=new_header("test", 10 + i), detected=False)))
              for i in range(3)]
     payloads = sent + valid
@@ -119,7 +119,8 @@ def _write_recording(path, messages: list[tuple[Stream, bytes]]) -> None:
     r = Recorder(path)
     t = time.time_ns() - 10**9
     for i, (stream, payload) in enumerate(messages):
-        r.write(Recorded(keys.stream(stream), None, payload, t + i * 10**6))
+        # the recorded commands are the arbiter's
+        r.write(Recorded(keys.publication(stream, CommandSource.ARBITER), None, payload, t + i * 10**6))
     r.close()
 
 

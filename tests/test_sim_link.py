@@ -177,3 +177,161 @@ def test_one_tcp_client_at_a_time_then_the_next(mesh: Mesh) -> None:
     first.close()
     third = connect(port)
     third.close()
+
+
+# --- MAVLink 2 signing, as the 11_signing recording shows ArduPilot doing it
+
+KEY = bytes(range(1, 33))
+WRONG_KEY = b"\x5a" * 32
+
+
+def sim_state(mesh: Mesh) -> dict:
+    """The simulated copter's own state, from the sim's status (not from what the link reports)."""
+    from common.messages import ServiceStatus, decode
+
+    with mesh.session() as s:
+        for r in s.get(mesh.cfg.keys.status("sim"), timeout=3.0):
+            if r.ok is not None:
+                return decode(r.ok.payload.to_bytes(), ServiceStatus).details
+    raise AssertionError("no status from the sim")
+
+
+def setup_signing(c: Any, key: bytes, timestamp: int | None = None) -> None:
+    if timestamp is None:
+        timestamp = int((time.time() - 1420070400) * 100_000)
+    c.mav.setup_signing_send(1, 1, key, timestamp)
+
+
+def use_key(c: Any, key: bytes | None) -> None:
+    """The client signs with `key` and accepts only packets signed with it (None: plain MAVLink 2)."""
+    if key is None:
+        c.disable_signing()
+    else:
+        c.setup_signing(key, sign_outgoing=True, link_id=2)
+
+
+def param_answered(c: Any, name: str = "FS_GCS_ENABLE", timeout: float = 1.0) -> bool:
+    """Asked with the client's current key; the answer listened for with KEY (what the autopilot signs with)."""
+    c.mav.param_request_read_send(1, 1, name.encode(), -1)
+    use_key(c, KEY)
+    return c.recv_match(type="PARAM_VALUE", blocking=True, timeout=timeout) is not None
+
+
+def until_signed(c: Any, on: bool, timeout: float = 3.0) -> None:
+    """Wait for a heartbeat signed with KEY (on) or unsigned (off): what the copter sends shows its signing."""
+    use_key(c, KEY if on else None)
+    deadline = time.monotonic() + timeout
+    while True:
+        left = deadline - time.monotonic()
+        assert left > 0, f"no {'signed' if on else 'unsigned'} heartbeat"
+        hb = c.recv_match(type="HEARTBEAT", blocking=True, timeout=left)
+        if hb is not None and hb.get_signed() is on:
+            return
+
+
+def test_signing_set_up_refuses_unsigned_and_wrong_key_on_a_radio_channel(mesh: Mesh) -> None:
+    port = free_tcp_port()
+    mesh.start("sim", "--mavlink", f"tcp:127.0.0.1:{port}", "--position-estimate-s", "0")
+    c = connect(port)
+    try:
+        send(c, mav.MAV_CMD_DO_SET_MODE, 1, 4)  # GUIDED, unsigned: accepted before signing is set up
+        assert ack(c, mav.MAV_CMD_DO_SET_MODE).result == mav.MAV_RESULT_ACCEPTED
+        setup_signing(c, KEY)
+        assert c.recv_match(type=["COMMAND_ACK", "STATUSTEXT"], blocking=True, timeout=0.5) is None  # no answer
+        until_signed(c, True)  # the client now hears only packets signed with KEY
+        for key in (None, WRONG_KEY):
+            use_key(c, key)
+            send(c, mav.MAV_CMD_DO_SET_MODE, 1, 9)  # LAND
+            c.mav.set_mode_send(1, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 9)
+            send(c, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196)
+            use_key(c, KEY)  # listen for what the autopilot would have answered
+            assert ack(c, mav.MAV_CMD_DO_SET_MODE, 1.0) is None
+            use_key(c, key)
+            assert not param_answered(c)
+            state = sim_state(mesh)
+            assert state["mode"] == "GUIDED" and not state["armed"]
+        assert sim_state(mesh)["mavlink_stats"]["rejected_signature"] >= 8
+        use_key(c, KEY)
+        assert param_answered(c)
+        send(c, mav.MAV_CMD_DO_SET_MODE, 1, 9)
+        assert ack(c, mav.MAV_CMD_DO_SET_MODE).result == mav.MAV_RESULT_ACCEPTED
+        assert sim_state(mesh)["mode"] == "LAND"
+        # 32 zero bytes and timestamp 0 clear it: unsigned output, unsigned commands obeyed again
+        setup_signing(c, bytes(32), 0)
+        until_signed(c, False)
+        send(c, mav.MAV_CMD_DO_SET_MODE, 1, 4)
+        assert ack(c, mav.MAV_CMD_DO_SET_MODE).result == mav.MAV_RESULT_ACCEPTED
+        assert sim_state(mesh)["mode"] == "GUIDED"
+    finally:
+        c.close()
+
+
+def test_setup_signing_refused_while_armed(mesh: Mesh) -> None:
+    port = free_tcp_port()
+    mesh.start("sim", "--mavlink", f"tcp:127.0.0.1:{port}", "--position-estimate-s", "0")
+    c = connect(port)
+    try:
+        send(c, mav.MAV_CMD_DO_SET_MODE, 1, 4)
+        assert ack(c, mav.MAV_CMD_DO_SET_MODE).result == mav.MAV_RESULT_ACCEPTED
+        send(c, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        assert ack(c, mav.MAV_CMD_COMPONENT_ARM_DISARM).result == mav.MAV_RESULT_ACCEPTED
+        setup_signing(c, KEY)
+        text = c.recv_match(type="STATUSTEXT", blocking=True, timeout=3)
+        assert text is not None and text.text == "ERROR: Won't setup signing when armed"
+        assert text.severity == mav.MAV_SEVERITY_ERROR
+        assert sim_state(mesh).get("signing") is False
+        send(c, mav.MAV_CMD_DO_SET_MODE, 1, 9)  # still unsigned and obeyed: no key was taken
+        assert ack(c, mav.MAV_CMD_DO_SET_MODE).result == mav.MAV_RESULT_ACCEPTED
+        hb = c.recv_match(type="HEARTBEAT", blocking=True, timeout=3)
+        assert hb is not None and not hb.get_signed()
+    finally:
+        c.close()
+
+
+def test_channel_0_accepts_unsigned_and_wrong_key_as_recorded(mesh: Mesh) -> None:
+    port = free_tcp_port()
+    mesh.start("sim", "--mavlink", f"tcp:127.0.0.1:{port}", "--position-estimate-s", "0",
+               "--mavlink-channel", "0")
+    c = connect(port)
+    try:
+        setup_signing(c, KEY)
+        until_signed(c, True)
+        for key, mode, name in ((None, 4, "GUIDED"), (WRONG_KEY, 5, "LOITER"), (KEY, 4, "GUIDED")):
+            use_key(c, key)
+            send(c, mav.MAV_CMD_DO_SET_MODE, 1, mode)
+            use_key(c, KEY)  # the answer is signed with the autopilot's key
+            assert ack(c, mav.MAV_CMD_DO_SET_MODE).result == mav.MAV_RESULT_ACCEPTED
+            assert sim_state(mesh)["mode"] == name
+        use_key(c, None)
+        c.mav.param_request_read_send(1, 1, b"FS_GCS_ENABLE", -1)
+        use_key(c, KEY)
+        answer = c.recv_match(type="PARAM_VALUE", blocking=True, timeout=2)
+        assert answer is not None and answer.get_signed()
+    finally:
+        c.close()
+
+
+def test_signing_set_up_over_serial0_protects_the_other_link_only(mesh: Mesh) -> None:
+    """The recording's layout: SITL's tcp:5760 (channel 0) and tcp:5762 (channel 1) on one copter, the key set up
+    over channel 0: channel 1 refuses unsigned commands, channel 0 still obeys them, both links send signed."""
+    usb, radio = free_tcp_port(), free_tcp_port()
+    mesh.start("sim", "--mavlink", f"tcp:127.0.0.1:{usb}", "--mavlink-channel", "0", "--position-estimate-s", "0",
+               "--second-mavlink", f"tcp:127.0.0.1:{radio}", "--second-channel", "1")
+    a, b = connect(usb), connect(radio)
+    try:
+        setup_signing(a, KEY)
+        until_signed(a, True)
+        until_signed(b, True)
+        use_key(b, None)
+        send(b, mav.MAV_CMD_DO_SET_MODE, 1, 5)  # LOITER, unsigned over the radio
+        use_key(b, KEY)
+        assert ack(b, mav.MAV_CMD_DO_SET_MODE, 1.0) is None
+        assert sim_state(mesh)["mode"] == "STABILIZE"
+        use_key(a, None)
+        send(a, mav.MAV_CMD_DO_SET_MODE, 1, 5)  # the same over USB
+        use_key(a, KEY)
+        assert ack(a, mav.MAV_CMD_DO_SET_MODE).result == mav.MAV_RESULT_ACCEPTED
+        assert sim_state(mesh)["mode"] == "LOITER"
+    finally:
+        a.close()
+        b.close()

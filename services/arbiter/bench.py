@@ -61,7 +61,7 @@ def _summary(name: str, lat_ms: list[float], sent: int) -> str:
 
 def run(frames: int, fps: float, verbose: bool) -> int:
     port_base = find_free_port_base()
-    cfg = BusConfig(vehicle="bench", port_base=port_base)
+    cfg = BusConfig.of_this_user(vehicle="bench", port_base=port_base)
     env = dict(os.environ, OMNIRACE_PORT_BASE=str(port_base), OMNIRACE_VEHICLE="bench",
                OMNIRACE_LOG_LEVEL="INFO" if verbose else "WARNING")
     proc = subprocess.Popen([sys.executable, "-m", "services.arbiter"], env=env,

@@ -14,6 +14,7 @@ import zenoh
 from common.bus import BusConfig
 from common.config import ConfigError, load, option
 from common.keys import Stream
+from common.messages import CommandSource
 from common.service import ServiceContext, run_service
 from services.arbiter.control import ControlMapping
 from services.arbiter.core import FLIGHTLINK, PERCEPTION_SERVICES, Arbiter, Pacer, SafetyRules
@@ -53,7 +54,7 @@ def setup(ctx: ServiceContext) -> None:
     grammar = load_grammar(cfg.grammar)
     core = Arbiter(grammar, cfg.control, cfg.safety, takeoff_height=cfg.takeoff_height, speed=cfg.speed)
     lock = threading.Lock()
-    pub = ctx.publisher(Stream.COMMAND)
+    pub = ctx.bus.publisher(Stream.COMMAND, CommandSource.ARBITER)
     ctx.log.info("grammar %s: %d rules", grammar.source, len(grammar.rules))
 
     period = 1.0 / cfg.rate_hz

@@ -17,7 +17,7 @@ import sys
 import time
 from collections.abc import Iterator
 
-from common.autopilot import sim_args
+from common.autopilot import sim_args, stored_signing_env
 from common.bus import Bus, BusConfig, find_free_port_base, open_session, wait_for_peers
 from common.cli import query_status
 from common.messages import (
@@ -70,8 +70,9 @@ def run(args: argparse.Namespace) -> int:
     port_base = find_free_port_base()
     mavlink_port = find_free_port_base(1)
     vehicle = f"bench{os.getpid()}"
-    cfg = BusConfig(vehicle=vehicle, port_base=port_base)
-    env = dict(os.environ, OMNIRACE_PORT_BASE=str(port_base), OMNIRACE_VEHICLE=vehicle, OMNIRACE_LOG_LEVEL="WARNING")
+    cfg = BusConfig.of_this_user(vehicle=vehicle, port_base=port_base)
+    env = dict(os.environ, OMNIRACE_PORT_BASE=str(port_base), OMNIRACE_VEHICLE=vehicle, OMNIRACE_LOG_LEVEL="WARNING",
+               **stored_signing_env())
     with _processes(args, env, mavlink_port), open_session(cfg, None) as session:
         wait_for_peers(session, 10.0)
         # the arbiter's source, as the pipeline would send it (a console would keep priority for seconds)

@@ -22,7 +22,7 @@ from collections.abc import Callable
 
 import msgspec
 
-from common.bus import Bus, BusConfig, tool_session
+from common.bus import Bus, BusConfig, Publisher, tool_session
 from common.config import ConfigError, add_arguments, from_namespace
 from common.keys import Stream
 from common.messages import (
@@ -82,7 +82,7 @@ class Console:
     def __init__(self, bus: Bus, source: CommandSource = CommandSource.CONSOLE):
         self.bus = bus
         self.source = source
-        self.pub = bus.publisher(Stream.COMMAND)
+        self._pubs = {source: bus.publisher(Stream.COMMAND, source)}
         self.telemetry: Telemetry | None = None
         self.got_telemetry = threading.Event()
         self.changed = threading.Condition()
@@ -90,6 +90,13 @@ class Console:
         self.session = new_session_id()
         self.epoch = 0  # none consented to yet: only hover, land, disarm and zero set-points work
         bus.subscribe(Stream.TELEMETRY, self._on_telemetry)
+
+    @property
+    def pub(self) -> Publisher:
+        """The publisher of the current `source`: each source has its own command key, which its Commands must use."""
+        if self.source not in self._pubs:
+            self._pubs[self.source] = self.bus.publisher(Stream.COMMAND, self.source)
+        return self._pubs[self.source]
 
     def _on_telemetry(self, t: Telemetry) -> None:
         with self.changed:

@@ -28,7 +28,7 @@ GUIDED = "GUIDED"
 LOITER = "LOITER"
 LAND = "LAND"
 # a console source wins over these
-SOURCE_PRIORITY = {CommandSource.CONSOLE: 2, CommandSource.ARBITER: 1}
+SOURCE_PRIORITY = {CommandSource.CONSOLE: 2, CommandSource.ARBITER: 1, CommandSource.GROUND_STATION: 0}
 GRAVITY = 9.80665  # m/s/s: a lean angle a accelerates the vehicle at GRAVITY * tan(a)
 
 

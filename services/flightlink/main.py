@@ -12,15 +12,25 @@ from typing import Any
 
 import zenoh
 
-from common.autopilot import DEFAULT_MAX_ALTITUDE, DEFAULT_MAX_RADIUS
+from common.autopilot import DEFAULT_MAX_ALTITUDE, DEFAULT_MAX_RADIUS, signing_key, signing_key_file
 from common.bus import BusConfig
 from common.config import ConfigError, load, option
+from common.credentials import CredentialsError
 from common.keys import Stream
-from common.messages import Action, Command, CommandSource, LinkState, Outcome, Telemetry, new_header
-from common.service import ServiceContext, run_service
+from common.messages import (
+    Action,
+    Command,
+    CommandSource,
+    LinkState,
+    Outcome,
+    Telemetry,
+    new_header,
+    new_session_id,
+)
+from common.service import ServiceContext, StartupError, run_service
 from services.flightlink import core, envelope, safety
 from services.flightlink.core import GUIDED, HOLDING_MODES, LAND, LOITER, PILOT_MODES, ControlOutput, Silence
-from services.flightlink.mavlink_io import MavlinkAutopilot
+from services.flightlink.mavlink_io import GcsRequest, MavlinkAutopilot
 from services.sim.link import parse_endpoint
 
 OUTCOMES_KEPT = 8
@@ -54,9 +64,16 @@ class FlightlinkConfig:
                                           "order of the set-point period)")
     telemetry_hz: float = option(20.0, "Telemetry publication rate")
     link_timeout: float = option(3.0, "seconds without an autopilot heartbeat before the link counts as lost")
-    gcs_forward: str = option("", "forward the MAVLink stream to a ground station, e.g. udpout:127.0.0.1:14550 "
-                                  "(QGroundControl); empty = off")
-    signing_key: str = option("", "MAVLink 2 signing secret (64 hex digits or a passphrase); empty = unsigned")
+    gcs_forward: str = option("", "send the autopilot's MAVLink stream to a ground station, e.g. "
+                                  "udpout:127.0.0.1:14550 (QGroundControl), to watch; what it sends back is dropped "
+                                  "(see --gcs-commands); empty = off")
+    gcs_commands: bool = option(False, "take the --gcs-forward ground station's arm, disarm, take-off, land and mode "
+                                       "requests as Commands of a ground_station source, under the same rules as "
+                                       "the operator's (never forced; arm, take-off and modes other than LAND need "
+                                       "the operator's consent, which a ground station never has)")
+    signing_key: str = option("", "MAVLink 2 signing secret (64 hex digits or a passphrase); empty = the key "
+                                  "`omnirace autopilot signing` stored (~/.config/omnirace/mavlink-signing.key), "
+                                  "unsigned if there is none")
     allow_no_gcs_failsafe: bool = option(False, "arm even when the autopilot has no GCS failsafe (FS_GCS_ENABLE 0, "
                                                 "unreadable, or MAV_GCS_SYSID not ours): if flightlink dies in "
                                                 "flight, the vehicle then holds position in GUIDED until its battery "
@@ -94,6 +111,8 @@ class FlightlinkConfig:
                               f"{self.land_after} (or a quiet console would land the vehicle under the arbiter)")
         if self.setpoint_hz < 10 or self.telemetry_hz < 10:
             raise ConfigError("--setpoint-hz and --telemetry-hz must be at least 10 (ArduPilot, arbiter)")
+        if self.gcs_commands and not self.gcs_forward:
+            raise ConfigError("--gcs-commands needs --gcs-forward: the ground station they come from")
         if self.max_setpoint_hz < self.setpoint_hz:
             raise ConfigError(f"--max-setpoint-hz {self.max_setpoint_hz} must be at least --setpoint-hz {self.setpoint_hz}")
 
@@ -115,9 +134,19 @@ class Flightlink:
                               max_age_s=cfg.max_command_age, future_skew_s=cfg.bus.max_clock_skew,
                               start=time.monotonic())
         self.actions_cfg = core.ActionConfig(default_height=cfg.takeoff_height)
+        try:
+            key = signing_key(cfg.signing_key)
+        except CredentialsError as e:
+            raise StartupError(f"signing key: {e}") from None
+        if key and not cfg.signing_key:
+            self.log.info("MAVLink signing with the key in %s", signing_key_file())
         self.ap = MavlinkAutopilot(cfg.link, source_system=cfg.source_system, target_system=cfg.target_system,
-                                   link_timeout_s=cfg.link_timeout, signing_key=cfg.signing_key,
-                                   forward=cfg.gcs_forward, watch_params=safety.SAFETY_PARAMS)
+                                   link_timeout_s=cfg.link_timeout, signing_key=key,
+                                   forward=cfg.gcs_forward, watch_params=safety.SAFETY_PARAMS,
+                                   on_gcs_request=self.on_gcs_request if cfg.gcs_commands else None)
+        # the ground station's requests as Commands of our own: one session, rising seq, one id per request
+        self.gcs_session = new_session_id()
+        self.gcs_seq = 0
         self.lock = threading.Lock()  # gate, authority, cap
         self.authority = core.Authority()
         # the action procedures' view of the autopilot: what they ask for is not taken for an interruption
@@ -141,6 +170,11 @@ class Flightlink:
     # --- commands
     def on_command(self, cmd: Command) -> None:
         now, wall = time.monotonic(), time.time()
+        if cmd.source is CommandSource.GROUND_STATION and cmd.session != self.gcs_session:
+            # only flightlink makes these, from its forwarded ground station: one on the bus is an impostor
+            if self.refusals.note("ground_station", now) is not None:
+                self.log.warning("Command claiming the ground_station source dropped: only flightlink makes those")
+            return
         with self.lock:
             decision = self.gate.on_command(cmd, now, wall)
         if decision.refused is not None:
@@ -153,6 +187,16 @@ class Flightlink:
             self.log.info("%s #%d from %s", cmd.action.value, cmd.command_id, cmd.source.value)
             self.queue_for(decision.execute).put(decision.execute)
         self.output(now, published=core.published_at(cmd))
+
+    def on_gcs_request(self, req: GcsRequest) -> None:
+        """A ground station's request, through the gate like any Command. It carries no consent (epoch 0): the
+        operator's processes alone give that, so it may land or disarm on the ground, not arm, take off or
+        switch to a flying mode."""
+        self.gcs_seq += 1
+        cmd = Command(header=new_header("flightlink", self.gcs_seq), source=CommandSource.GROUND_STATION,
+                      session=self.gcs_session, action=req.action, command_id=self.gcs_seq, mode=req.mode,
+                      height=req.height, note=f"ground station {req.what}")
+        self.on_command(cmd)
 
     def log_refusal(self, cmd: Command, why: core.Refusal, now: float, wall: float) -> None:
         unlogged = self.refusals.note(why.value, now)
@@ -382,6 +426,7 @@ class Flightlink:
         return {"link": s.link.value, "autopilot_system": s.system_id, "mode": s.mode, "armed": s.armed,
                 "following": self.gate.following.value if self.gate.following else "", "busy": self.busy,
                 "control": self.cfg.control.value, "mavlink": dict(self.ap.counters),
+                "signing": bool(self.ap.signing_key),
                 "control_epoch": self.gate.epoch, "interruption": self.gate.interruption,
                 "foreign_mode": self.authority.foreign_mode,
                 "commands_refused": {k.value: v for k, v in self.gate.refused.items()},

@@ -2,6 +2,14 @@
 
 A reader thread owns all receiving; any thread may send (one lock). The vehicle's state is kept in a
 `VehicleState` that the reader updates and others copy.
+
+Signing: with a key (by default the one `omnirace autopilot signing` stored), every packet sent is signed and only
+packets signed with that key are heard. The ground-station forward sends the autopilot's stream out; what the
+ground station sends back reaches the autopilot only as one of flightlink's own Commands (`gcs_request`), through
+the same gate as the operator's, and everything else it sends is dropped: its raw bytes would be unsigned (refused
+by a signed autopilot anyway) and would bypass every rule flightlink applies. Its heartbeats are dropped too:
+flightlink's own are the ground station the autopilot's GCS failsafe counts, and a forwarded one (a ground station
+using the same system id 255) would keep that failsafe quiet after flightlink died.
 """
 
 from __future__ import annotations
@@ -13,17 +21,18 @@ import os
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported, or it speaks MAVLink 1
 
 from pymavlink import mavutil
 
-from common.messages import LinkState
-from services.flightlink.core import Ack, Cmd, VehicleState, link_state
+from common.messages import Action, LinkState
+from services.flightlink.core import Ack, BurstLog, Cmd, VehicleState, link_state
 from services.flightlink.envelope import track_home
 from services.flightlink.safety import confirmed
-from services.sim.link import signing_secret
+from services.sim.link import ARM_DISARM_FORCE, signing_secret
 
 mavlink = mavutil.mavlink
 log = logging.getLogger("omnirace.flightlink.mavlink")
@@ -52,6 +61,9 @@ PARAM_RETRIES = 1
 BACKOFF_S = (0.1, 0.25, 0.5, 1.0)
 
 
+SIGNING_LINK_ID = 1  # our signing stream's link id (the autopilot tells streams apart by link, system, component)
+
+
 def backoff_s(failures: int) -> float:
     """The wait before the next connection attempt after `failures` failed ones in a row (0: none)."""
     if failures <= 0:
@@ -76,20 +88,69 @@ def split_link(link: str) -> tuple[str, dict[str, Any]]:
     return link, {}
 
 
+@dataclass(frozen=True)
+class GcsRequest:
+    """A discrete request of a ground station, in flightlink's vocabulary."""
+
+    action: Action
+    mode: str = ""
+    height: float = 0.0
+    what: str = ""  # the MAVLink it came as, for the log
+
+
+def gcs_request(m: Any, autopilot_system: int) -> GcsRequest | None:
+    """The discrete request a ground station's packet carries, if flightlink knows it; None for anything else
+    (set-points, RC overrides, parameters, missions, heartbeats, an unknown mode, another vehicle's: dropped). A
+    forced disarm becomes a plain DISARM: flightlink never forces one, so in flight the autopilot refuses it."""
+    kind = m.get_type()
+    if getattr(m, "target_system", 0) not in (0, autopilot_system):
+        return None
+    if kind == "SET_MODE":
+        mode = mavutil.mode_mapping_acm.get(m.custom_mode)
+        if not m.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED or mode is None:
+            return None
+        return GcsRequest(Action.SET_MODE, mode=mode, what=f"SET_MODE {mode}")
+    if kind != "COMMAND_LONG":
+        return None
+    cmd = m.command
+    if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+        forced = " (forced)" if round(m.param2) == ARM_DISARM_FORCE else ""
+        if m.param1 >= 0.5:
+            return GcsRequest(Action.ARM, what=f"ARM{forced}")
+        return GcsRequest(Action.DISARM, what=f"DISARM{forced}")
+    if cmd == mavlink.MAV_CMD_NAV_TAKEOFF:
+        return GcsRequest(Action.TAKEOFF, height=max(0.0, float(m.param7)), what="NAV_TAKEOFF")
+    if cmd == mavlink.MAV_CMD_NAV_LAND:
+        return GcsRequest(Action.LAND, what="NAV_LAND")
+    if cmd == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+        return GcsRequest(Action.SET_MODE, mode="RTL", what="NAV_RETURN_TO_LAUNCH")
+    if cmd == mavlink.MAV_CMD_DO_SET_MODE:
+        mode = mavutil.mode_mapping_acm.get(int(m.param2))
+        if not int(m.param1) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED or mode is None:
+            return None
+        return GcsRequest(Action.SET_MODE, mode=mode, what=f"DO_SET_MODE {mode}")
+    return None
+
+
 class MavlinkAutopilot:
     """The connection to one autopilot. `start()` runs the reader; call `close()` to stop."""
 
     def __init__(self, link: str, *, source_system: int = 255, source_component: int = mavlink.MAV_COMP_ID_MISSIONPLANNER,
                  target_system: int = 0, link_timeout_s: float = 3.0, signing_key: str = "",
                  forward: str = "", on_connected: Callable[[], None] | None = None,
-                 watch_params: tuple[str, ...] = ()):
+                 watch_params: tuple[str, ...] = (), accept_unsigned: bool = False,
+                 on_gcs_request: Callable[[GcsRequest], None] | None = None):
         self.link = link
         self.source_system = source_system
         self.source_component = source_component
         self.target_system = target_system  # 0: the first autopilot heard
         self.link_timeout_s = link_timeout_s
         self.signing_key = signing_key
+        # hear unsigned packets too while signing (the signing tool, which may find the autopilot still unsigned)
+        self.accept_unsigned = accept_unsigned
         self.forward_spec = forward
+        self.on_gcs_request = on_gcs_request  # None: what the ground station sends is dropped
+        self._gcs_drops = BurstLog()
         self.on_connected = on_connected
         self.conn: Any = None
         self.forward: Any = None
@@ -101,7 +162,9 @@ class MavlinkAutopilot:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.counters = {"connects": 0, "received": 0, "sent": 0, "ignored_other_system": 0, "bad": 0,
-                         "forwarded": 0}
+                         "bad_signature": 0, "forwarded": 0, "gcs_dropped": 0, "gcs_requests": 0}
+        self._signature_warned = False  # this connection's rejected signatures have been logged
+        self.last_unsigned = -math.inf  # when the autopilot last sent an unsigned packet that was heard
         self._failures = 0  # connection attempts in a row that ended without an autopilot heartbeat
         self._failure_logged = ""  # the failure last logged: the same one again is not repeated
         self._session_heard = False  # the current session has heard an autopilot heartbeat
@@ -142,9 +205,9 @@ class MavlinkAutopilot:
 
             conn.handle_eof = dropped
             conn.handle_disconnect = dropped
-        if self.signing_key:
-            conn.setup_signing(signing_secret(self.signing_key), sign_outgoing=True, link_id=1)
+        self._apply_signing(conn)
         conn.mav.robust_parsing = True
+        self._signature_warned = False
         self.conn = conn
         self.counters["connects"] += 1
         self._session_heard = False
@@ -156,6 +219,22 @@ class MavlinkAutopilot:
             except Exception as e:
                 log.warning("cannot open ground-station forwarding %s: %s", self.forward_spec, e)
         return True
+
+    def _apply_signing(self, conn: Any) -> None:
+        if self.signing_key:
+            unsigned = (lambda _mav, _msg_id: True) if self.accept_unsigned else None
+            conn.setup_signing(signing_secret(self.signing_key), sign_outgoing=True, link_id=SIGNING_LINK_ID,
+                               allow_unsigned_callback=unsigned)
+        else:
+            conn.disable_signing()
+
+    def use_signing(self, key: str, accept_unsigned: bool = False) -> None:
+        """Sign with `key` from the next packet on ("" = unsigned), on this connection and the next ones."""
+        with self._send_lock:
+            self.signing_key = key
+            self.accept_unsigned = accept_unsigned
+            if self.conn is not None:
+                self._apply_signing(self.conn)
 
     def _close_conn(self) -> None:
         conn, self.conn = self.conn, None
@@ -207,21 +286,39 @@ class MavlinkAutopilot:
             self._close_conn()
 
     def _forward_from_gcs(self) -> None:
+        """What the ground station sent: a known discrete request goes to `on_gcs_request` (flightlink's gate),
+        the rest is dropped and counted, one log line per burst."""
         if self.forward is None or self.conn is None:
             return
         try:
             m = self.forward.recv_msg()
         except Exception:
             return
-        if m is not None and m.get_type() != "BAD_DATA":
-            with self._send_lock:
-                self.conn.write(m.get_msgbuf())
+        if m is None or m.get_type() == "BAD_DATA":
+            return
+        request = gcs_request(m, self.target()) if self.on_gcs_request is not None else None
+        if request is None:
+            self.counters["gcs_dropped"] += 1
+            unlogged = self._gcs_drops.note("dropped", time.monotonic())
+            if unlogged is not None:
+                more = f" ({unlogged} more since the last such line)" if unlogged else ""
+                why = "not a request flightlink takes" if self.on_gcs_request is not None else \
+                    "ground-station commands are off (--gcs-commands)"
+                log.warning("ground station %s from system %d dropped: %s%s", m.get_type(), m.get_srcSystem(),
+                            why, more)
+            return
+        self.counters["gcs_requests"] += 1
+        log.info("ground station system %d asks %s", m.get_srcSystem(), request.what)
+        self.on_gcs_request(request)
 
     # --- receive
     def _handle(self, m: Any, now: float) -> None:
         kind = m.get_type()
         if kind == "BAD_DATA":
-            self.counters["bad"] += 1
+            if "signature" in str(getattr(m, "reason", "")).lower():
+                self._bad_signature()
+            else:
+                self.counters["bad"] += 1
             return
         src = m.get_srcSystem()
         if kind == "HEARTBEAT" and self.target_system == 0 and m.autopilot != mavlink.MAV_AUTOPILOT_INVALID \
@@ -232,6 +329,9 @@ class MavlinkAutopilot:
             self.counters["ignored_other_system"] += 1
             return
         self.counters["received"] += 1
+        if not m.get_signed():
+            with self._cond:
+                self.last_unsigned = now
         if self.forward is not None:
             with contextlib.suppress(Exception):
                 self.forward.write(m.get_msgbuf())
@@ -307,8 +407,20 @@ class MavlinkAutopilot:
             track_home(s)
             self._cond.notify_all()
 
+    def _bad_signature(self) -> None:
+        self.counters["bad_signature"] += 1
+        if not self._signature_warned:
+            self._signature_warned = True
+            log.warning("packets on %s are unsigned or signed with another key and are ignored: the autopilot has "
+                        "not this key (run `omnirace autopilot signing` over a trusted link) or someone else is "
+                        "talking on the link", self.link)
+
     def _on_first_heartbeat(self) -> None:
         """A new link (or the autopilot came back): ask for the streams, which ArduPilot does not send unasked."""
+        if not self.signing_key:
+            # said for the simulated copter too: nothing it reports sets it apart from a real one
+            log.warning("MAVLink on %s is unsigned: anything that can reach the link can command the vehicle "
+                        "(run `omnirace autopilot signing` over a trusted link)", self.link)
         for msg_id, hz in STREAMS_HZ.items():
             self.send_command_number(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / hz, 0, 0, 0, 0, 0))
         if self.on_connected is not None:
@@ -392,6 +504,14 @@ class MavlinkAutopilot:
         if what and self.on_write is not None:
             self.on_write(what)
         return True
+
+    def send_message(self, fn: Callable[[Any], None]) -> bool:
+        """Send what `fn` writes with the connection's pymavlink encoder (a message with no helper of its own)."""
+        return self._write(fn)
+
+    def heard_unsigned_since(self, since: float, timeout: float) -> bool:
+        """True once an unsigned packet from the autopilot is heard after `since` (monotonic), within `timeout`."""
+        return self.wait_until(lambda _s: self.last_unsigned >= since, timeout)
 
     def target(self) -> int:
         return self.target_system or 1

@@ -488,7 +488,7 @@ def _record_live(ns: argparse.Namespace, take: Callable[[np.ndarray, Handedness,
     kwargs = {"vehicle": ns.vehicle, "connect": tuple(ns.connect)}
     if ns.port_base is not None:
         kwargs["port_base"] = ns.port_base
-    cfg = BusConfig(**kwargs)
+    cfg = BusConfig.of_this_user(**kwargs)
     done = threading.Event()
 
     def on_hand(hand) -> None:

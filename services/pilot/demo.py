@@ -24,7 +24,7 @@ from typing import IO
 
 import numpy as np
 
-from common.autopilot import sim_args
+from common.autopilot import sim_args, stored_signing_env
 from common.bus import Bus, BusConfig, find_free_port_base, open_session
 from common.keys import Stream
 from common.messages import Command, LinkState, Telemetry
@@ -83,7 +83,7 @@ class Pipeline:
         self.env = {k: v for k, v in os.environ.items()
                     if k not in ("OMNIRACE_CONNECT", "OMNIRACE_LISTEN", "OMNIRACE_ZENOH_CONFIG")}
         self.env.update({"OMNIRACE_PORT_BASE": str(port_base), "OMNIRACE_VEHICLE": VEHICLE,
-                         "PYTHONUNBUFFERED": "1"})
+                         "PYTHONUNBUFFERED": "1", **stored_signing_env()})
 
     def start(self, name: str, *args: str) -> Child:
         path = self.logs / f"{name}.log"
@@ -216,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     port_base = find_free_port_base()
-    cfg = BusConfig(vehicle=VEHICLE, port_base=port_base)
+    cfg = BusConfig.of_this_user(vehicle=VEHICLE, port_base=port_base)
     pipe = Pipeline(port_base, logs)
     t0 = time.time()
     say(f"OmniRace demo: track {track.name} ({len(track.gates)} gates), private mesh on ports {port_base}+, "

@@ -109,6 +109,7 @@ class Severity(enum.StrEnum):
     """Named like MAV_SEVERITY_*."""
 
     CRITICAL = "CRITICAL"
+    ERROR = "ERROR"
     WARNING = "WARNING"
     NOTICE = "NOTICE"
     INFO = "INFO"
@@ -433,6 +434,13 @@ class Copter:
         p = self.params
         frac = max(0.0, 1.0 - self._flight_s / p.battery_capacity_s)
         return p.battery_empty_v + frac * (p.battery_full_v - p.battery_empty_v), round(frac * 100)
+
+    def may_setup_signing(self) -> bool:
+        """ArduPilot takes a new signing key only while disarmed (and says why not)."""
+        if self.armed:
+            self._say("ERROR: Won't setup signing when armed", Severity.ERROR)
+            return False
+        return True
 
     def _say(self, text: str, severity: Severity = Severity.INFO) -> None:
         self.texts.append(StatusText(severity, text))

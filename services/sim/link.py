@@ -253,24 +253,22 @@ def quaternion_to_euler(q: list[float]) -> tuple[float, float, float]:
 
 
 class SimEndpoint:
-    """One copter behind one transport. `tick(now)` steps the copter and sends what is due."""
+    """One copter behind one transport. `tick(now)` steps the copter and sends what is due. A copter with more
+    links (SITL's serial0 and serial1) has one endpoint per link, joined with `join`."""
 
-    def __init__(self, copter: Copter, transport: Transport, *, system_id: int = 1, signing_key: str = "", home: tuple[float, float, float] = (-35.363261, 149.165230, 584.0)):
+    def __init__(self, copter: Copter, transport: Transport, *, system_id: int = 1, signing_key: str = "",
+                 channel: int = 1, home: tuple[float, float, float] = (-35.363261, 149.165230, 584.0)):
         self.copter = copter
         self.transport = transport
         self.system_id = system_id
+        self.channel = channel  # ArduPilot's MAVLINK_COMM_n: 0 is SERIAL0 (USB; SITL's tcp:5760), trusted
         self.home = home
         self.writer = _Writer(transport)
         self.mav = mavlink.MAVLink(self.writer, srcSystem=system_id, srcComponent=mavlink.MAV_COMP_ID_AUTOPILOT1)
         self.mav.robust_parsing = True
+        self.group: list[SimEndpoint] = [self]  # every endpoint of this copter (one key, texts to all)
         if signing_key:
-            self.mav.signing.secret_key = signing_secret(signing_key)
-            self.mav.signing.sign_outgoing = True
-            self.mav.signing.link_id = 0
-            self.mav.signing.timestamp = signing_timestamp()
-            # like ArduPilot: only RADIO_STATUS may come unsigned once signing is on
-            self.mav.signing.allow_unsigned_callback = (
-                lambda _mav, msg_id: msg_id == mavlink.MAVLINK_MSG_ID_RADIO_STATUS)
+            self.start_signing(signing_secret(signing_key), signing_timestamp())
         self.stats = LinkStats()
         self.setpoint_intervals: deque[tuple[float, float]] = deque(maxlen=4000)
         self._last_setpoint: float | None = None
@@ -281,6 +279,52 @@ class SimEndpoint:
         self.reset_streams()
         if isinstance(transport, TcpServer):
             transport.on_connect = self.reset_streams
+
+    def join(self, other: SimEndpoint) -> None:
+        """`other` is another link of the same copter: they share the signing key and the status texts."""
+        group = self.group + [e for e in other.group if e not in self.group]
+        for endpoint in group:
+            endpoint.group = group
+        if self.signing:
+            other.start_signing(self.mav.signing.secret_key, self.mav.signing.timestamp)
+
+    @property
+    def signing(self) -> bool:
+        return self.mav.signing.secret_key is not None
+
+    def start_signing(self, secret: bytes, timestamp: int) -> None:
+        """Sign every packet from now on and check every one received, as ArduPilot does once it has a key."""
+        s = self.mav.signing
+        s.secret_key = secret
+        s.sign_outgoing = True
+        s.link_id = self.channel
+        s.timestamp = max(timestamp, s.timestamp)
+        s.stream_timestamps = {}
+        s.allow_unsigned_callback = self._accept_unsigned
+
+    def stop_signing(self) -> None:
+        s = self.mav.signing
+        s.secret_key = None
+        s.sign_outgoing = False
+        s.allow_unsigned_callback = None
+
+    def _accept_unsigned(self, _mav: Any, msg_id: int) -> bool:
+        """ArduPilot's accept_unsigned_callback: channel 0 takes anything (it is assumed to be USB); the other
+        channels take only what a radio itself sends."""
+        return self.channel == 0 or msg_id in (mavlink.MAVLINK_MSG_ID_RADIO_STATUS, mavlink.MAVLINK_MSG_ID_RADIO)
+
+    def _setup_signing(self, m: Any) -> None:
+        """SETUP_SIGNING as ArduPilot handles it: no ACK either way; refused while armed; a zero key clears."""
+        if not self.copter.may_setup_signing():
+            return
+        key = bytes(m.secret_key)
+        clear = not any(key) and m.initial_timestamp == 0
+        for endpoint in self.group:  # ArduPilot keeps one key for all its links
+            if clear:
+                endpoint.stop_signing()
+            else:
+                endpoint.start_signing(key, m.initial_timestamp)
+        log.info("signing cleared" if clear else "signing set up: every packet on every link is signed from now on")
 
     def reset_streams(self) -> None:
         """ArduPilot sends only its 1 Hz heartbeat until a client asks for streams."""
@@ -358,6 +402,9 @@ class SimEndpoint:
         if kind == "COMMAND_LONG":
             if self._for_me(m):
                 self._command(m)
+        elif kind == "SETUP_SIGNING":
+            if self._for_me(m):
+                self._setup_signing(m)
         elif kind == "SET_MODE":
             if m.target_system == self.system_id:
                 # legacy message: no COMMAND_ACK, only the status text on failure
@@ -511,10 +558,12 @@ class SimEndpoint:
                 self._due[msg_id] = nxt if nxt > now_mono else now_mono + period
 
     def _flush_texts(self) -> None:
+        """The copter's status texts, to every link (as ArduPilot sends them)."""
         for t in self.copter.drain_texts():
             log.info("statustext: %s", t.text)
-            if self.transport.connected:
-                self.mav.statustext_send(_SEVERITY[t.severity], t.text.encode()[:50])
+            for endpoint in self.group:
+                if endpoint.transport.connected:
+                    endpoint.mav.statustext_send(_SEVERITY[t.severity], t.text.encode()[:50])
 
     def _banner(self) -> None:
         self.mav.statustext_send(mavlink.MAV_SEVERITY_INFO, b"ArduCopter V4.7.0 (OmniRace sim)")

@@ -19,6 +19,7 @@ from common.service import ServiceContext, StartupError, run_service
 from services.sim.core import PARAM_TYPES, Copter, store_param
 from services.sim.link import SimEndpoint, open_transport, parse_endpoint
 
+MAX_CHANNEL = 7  # ArduPilot's MAVLINK_COMM_NUM_BUFFERS - 1 on a board with many serial ports
 TRAJECTORY_COLUMNS = ("time", "t", "north", "east", "down", "vn", "ve", "vd", "yaw", "roll", "pitch", "armed",
                       "mode", "landed_state")
 
@@ -38,8 +39,15 @@ class SimConfig:
     system_id: int = option(1, "the simulated autopilot's MAVLink system id")
     param: tuple[str, ...] = option((), "NAME=VALUE: start with this ArduCopter parameter instead of its default "
                                         "(like a SITL started with a parameter file), e.g. FS_GCS_ENABLE=5")
-    signing_key: str = option("", "MAVLink 2 signing secret (64 hex digits or a passphrase); when set, unsigned "
-                                  "packets are rejected")
+    signing_key: str = option("", "MAVLink 2 signing key held from the start (64 hex digits or a passphrase), as if "
+                                  "set up earlier; otherwise SETUP_SIGNING sets one (`omnirace autopilot signing`)")
+    mavlink_channel: int = option(1, "ArduPilot's MAVLink channel number of the endpoint: once signing is set up, "
+                                     "channel 0 (SERIAL0, the USB port; SITL's tcp:5760 is one) still takes unsigned "
+                                     "and wrongly signed packets, any other channel (a radio) only correctly signed "
+                                     "ones")
+    second_mavlink: str = option("", "a second MAVLink endpoint of the same copter, as SITL's tcp:5762 (SERIAL1) is: "
+                                     "another ground station's link; same forms as --mavlink; empty = none")
+    second_channel: int = option(2, "ArduPilot's channel number of --second-mavlink (see --mavlink-channel)")
     home: str = option("-35.363261,149.165230,584", "home latitude,longitude,altitude (m) for GLOBAL_POSITION_INT")
 
     def validate(self) -> None:
@@ -55,6 +63,16 @@ class SimConfig:
             raise ConfigError(f"--trajectory-hz {self.trajectory_hz} must be > 0 and at most --sim-rate-hz")
         if not 1 <= self.system_id <= 255:
             raise ConfigError("--system-id must be between 1 and 255")
+        for name in ("mavlink_channel", "second_channel"):
+            if not 0 <= getattr(self, name) <= MAX_CHANNEL:
+                raise ConfigError(f"--{name.replace('_', '-')} {getattr(self, name)} must be between 0 and {MAX_CHANNEL}")
+        if self.second_mavlink:
+            try:
+                parse_endpoint(self.second_mavlink)
+            except ValueError as e:
+                raise ConfigError(f"--second-mavlink: {e}") from None
+            if self.second_channel == self.mavlink_channel:
+                raise ConfigError("--second-channel must differ from --mavlink-channel: one channel per link")
         self.param_values()
         try:
             self.home_tuple()
@@ -131,7 +149,18 @@ def setup(ctx: ServiceContext) -> None:
     ctx.log.info("parameters other than the defaults: %s",
                  " ".join(f"{n}={v:g}" for n, v in cfg.param_values().items()) or "none")
     endpoint = SimEndpoint(copter, transport, system_id=cfg.system_id, signing_key=cfg.signing_key,
-                           home=cfg.home_tuple())
+                           channel=cfg.mavlink_channel, home=cfg.home_tuple())
+    others: list[SimEndpoint] = []
+    if cfg.second_mavlink:
+        try:
+            second = open_transport(cfg.second_mavlink)
+        except OSError as e:
+            raise StartupError(f"cannot serve MAVLink on {cfg.second_mavlink}: {e}") from None
+        ctx.on_stop(second.close)
+        others.append(SimEndpoint(copter, second, system_id=cfg.system_id, channel=cfg.second_channel,
+                                  home=cfg.home_tuple()))
+        endpoint.join(others[-1])
+        ctx.log.info("second MAVLink endpoint on %s (channel %d)", cfg.second_mavlink, cfg.second_channel)
     traj: TrajectoryLog | None = None
     if cfg.trajectory is not None:
         try:
@@ -139,18 +168,20 @@ def setup(ctx: ServiceContext) -> None:
         except OSError as e:
             raise StartupError(f"cannot write --trajectory {cfg.trajectory}: {e}") from None
         ctx.on_stop(traj.close)
-    ctx.log.info("serving MAVLink on %s (system id %d)", cfg.mavlink, cfg.system_id)
+    ctx.log.info("serving MAVLink on %s (system id %d, channel %d)", cfg.mavlink, cfg.system_id, cfg.mavlink_channel)
 
     def details() -> dict[str, Any]:
         c = copter
         return {"mavlink": cfg.mavlink, "client": transport.connected, "mode": c.mode.value, "armed": c.armed,
                 "landed_state": c.landed_state.value, "position_ned": [round(v, 3) for v in c.pos],
-                "has_position": c.has_position, "gcs_failsafe": c.gcs_failsafe,
+                "has_position": c.has_position, "signing": endpoint.signing, "gcs_failsafe": c.gcs_failsafe,
                 "fence_breached": sorted(k.name for k in c.fence_breached), "fence_breaches": c.fence_breach_count,
                 "velocity_target": ([round(v, 3) for v in (c.velocity_target.north, c.velocity_target.east,
                                                             c.velocity_target.down)]
                                     if c.velocity_target is not None else None), "mavlink_stats": vars(endpoint.stats),
-                "setpoints_received": endpoint.setpoint_summary()}
+                "setpoints_received": endpoint.setpoint_summary(),
+                **({"second_mavlink": {"client": others[0].transport.connected, "stats": vars(others[0].stats)}}
+                   if others else {})}
 
     ctx.status_details(details)
     period = 1.0 / cfg.sim_rate_hz
@@ -159,9 +190,13 @@ def setup(ctx: ServiceContext) -> None:
         next_t = time.monotonic()
         while not ctx.stop.is_set():
             endpoint.feed(transport.poll(next_t - time.monotonic()))
+            for other in others:  # at most one physics step late: a second ground station's link
+                other.feed(other.transport.poll(0.0))
             now = time.monotonic()
             if now >= next_t:
                 endpoint.tick(now)
+                for other in others:
+                    other.tick(now)
                 if traj is not None:
                     traj.maybe_write(copter, now)
                 next_t += period
