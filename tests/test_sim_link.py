@@ -258,6 +258,7 @@ def test_signing_set_up_refuses_unsigned_and_wrong_key_on_a_radio_channel(mesh: 
         assert sim_state(mesh)["mode"] == "LAND"
         # 32 zero bytes and timestamp 0 clear it: unsigned output, unsigned commands obeyed again
         setup_signing(c, bytes(32), 0)
+        use_key(c, None)  # an unsigned client from here on: it hears unsigned packets and sends them
         until_signed(c, False)
         send(c, mav.MAV_CMD_DO_SET_MODE, 1, 4)
         assert ack(c, mav.MAV_CMD_DO_SET_MODE).result == mav.MAV_RESULT_ACCEPTED
