@@ -45,7 +45,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "flightlink": ("services.flightlink.main:main", "run the MAVLink bridge to ArduPilot (command -> MAVLink -> telemetry)"),
     "sim": ("services.sim.main:main", "run the simulated ArduCopter (MAVLink on tcp:127.0.0.1:5760)"),
     "command": ("services.flightlink.console:main", "send an operator command (arm, takeoff, land, ...) and wait for its outcome"),
-    "autopilot": ("services.flightlink.autopilot:main", "the autopilot's own failsafe and fence: show, or setup before flying"),
+    "autopilot": ("services.flightlink.autopilot:main", "the autopilot's own failsafe, fence and signing key: show, setup, signing"),
     "models": ("services.handpose.models:main", "fetch or locate the MediaPipe hand model (models fetch)"),
     "hand": ("services.handpose.tools:main", "detect hands in photos (hand detect IMAGE...)"),
     "pilot": ("services.pilot.main:main", "run the virtual pilot: a simulated operator's hand flying the race"),
