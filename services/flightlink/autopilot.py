@@ -28,11 +28,11 @@ from dataclasses import dataclass
 from common import credentials
 from common.autopilot import DEFAULT_MAX_ALTITUDE, DEFAULT_MAX_RADIUS, signing_key, signing_key_file
 from common.config import ConfigError, add_arguments, from_namespace, option
+from common.mavlink import signing_secret, signing_timestamp
 from common.messages import LinkState
 from services.flightlink import safety
 from services.flightlink.main import FlightlinkConfig
 from services.flightlink.mavlink_io import MavlinkAutopilot, mavlink
-from services.sim.link import signing_secret, signing_timestamp
 
 EXIT_OK, EXIT_FAILED = 0, 1
 SIGNING_KEY_BYTES = 32  # MAVLink 2's secret key length

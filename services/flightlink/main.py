@@ -17,6 +17,7 @@ from common.bus import BusConfig
 from common.config import ConfigError, load, option
 from common.credentials import CredentialsError
 from common.keys import Stream
+from common.mavlink import parse_endpoint
 from common.messages import (
     Action,
     Command,
@@ -31,7 +32,6 @@ from common.service import ServiceContext, StartupError, run_service
 from services.flightlink import core, envelope, safety
 from services.flightlink.core import GUIDED, HOLDING_MODES, LAND, LOITER, PILOT_MODES, ControlOutput, Silence
 from services.flightlink.mavlink_io import GcsRequest, MavlinkAutopilot
-from services.sim.link import parse_endpoint
 
 OUTCOMES_KEPT = 8
 PARAMS_WAIT_S = 3.0  # the longest an ARM waits for the parameters read at connect (two tries take about 1 s)

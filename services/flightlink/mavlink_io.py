@@ -28,11 +28,11 @@ os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported, or it s
 
 from pymavlink import mavutil
 
+from common.mavlink import ARM_DISARM_FORCE, signing_secret
 from common.messages import Action, LinkState
 from services.flightlink.core import Ack, BurstLog, Cmd, VehicleState, link_state
 from services.flightlink.envelope import track_home
 from services.flightlink.safety import confirmed
-from services.sim.link import ARM_DISARM_FORCE, signing_secret
 
 mavlink = mavutil.mavlink
 log = logging.getLogger("omnirace.flightlink.mavlink")

@@ -9,7 +9,6 @@ MAV_CMD_SET_MESSAGE_INTERVAL (plus FENCE_STATUS, unasked, at a breach).
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import logging
 import math
 import os
@@ -25,33 +24,15 @@ os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported, or it s
 from pymavlink import mavutil
 
 from common.autopilot import FenceType
+from common.mavlink import ARM_DISARM_FORCE, parse_endpoint, signing_secret, signing_timestamp
 from services.sim.core import PARAM_TYPES, Copter, Landed, ParamType, Result, Severity
 
 mavlink = mavutil.mavlink
 log = logging.getLogger("omnirace.sim.link")
 
-# ArduPilot's "force" value in param2 of MAV_CMD_COMPONENT_ARM_DISARM (skips checks / disarms in flight)
-ARM_DISARM_FORCE = 21196
-SIGNING_EPOCH = 1420070400  # MAVLink 2 signing timestamps count 10 us units from 2015-01-01
 MODE_NUMBERS = {name: num for num, name in mavutil.mode_mapping_acm.items()}
 MAX_DATAGRAM = 65535
 PARAM_INDEX_NONE = 65535  # ArduPilot's param_index in a PARAM_VALUE answering a read by name or a set
-
-
-def signing_secret(key: str) -> bytes:
-    """The 32-byte MAVLink 2 signing secret: 64 hex digits as they are, else SHA-256 of a passphrase."""
-    key = key.strip()
-    try:
-        raw = bytes.fromhex(key)
-        if len(raw) == 32:
-            return raw
-    except ValueError:
-        pass
-    return hashlib.sha256(key.encode()).digest()
-
-
-def signing_timestamp() -> int:
-    return int((max(time.time(), SIGNING_EPOCH) - SIGNING_EPOCH) * 100_000)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -68,20 +49,6 @@ class Transport(Protocol):
     def connected(self) -> bool: ...
 
     def close(self) -> None: ...
-
-
-def parse_endpoint(spec: str) -> tuple[str, str, int]:
-    """('tcp'|'udpin'|'udpout', host, port) from tcp:HOST:PORT, udp:/udpin:HOST:PORT or udpout:HOST:PORT."""
-    kind, sep, rest = spec.partition(":")
-    host, sep2, port = rest.rpartition(":")
-    if not sep or not sep2 or not port.isdigit() or not host:
-        raise ValueError(f"{spec!r} must look like tcp:HOST:PORT, udpin:HOST:PORT or udpout:HOST:PORT")
-    kind = {"udp": "udpin"}.get(kind, kind)
-    if kind not in ("tcp", "udpin", "udpout"):
-        raise ValueError(f"{spec!r}: unknown transport {kind!r} (tcp, udpin, udpout)")
-    if not 0 < int(port) < 65536:
-        raise ValueError(f"{spec!r}: port out of range")
-    return kind, host, int(port)
 
 
 class TcpServer:

@@ -15,9 +15,10 @@ from typing import Any
 
 from common.bus import BusConfig
 from common.config import ConfigError, load, option
+from common.mavlink import parse_endpoint
 from common.service import ServiceContext, StartupError, run_service
 from services.sim.core import PARAM_TYPES, Copter, store_param
-from services.sim.link import SimEndpoint, open_transport, parse_endpoint
+from services.sim.link import SimEndpoint, open_transport
 
 MAX_CHANNEL = 7  # ArduPilot's MAVLINK_COMM_NUM_BUFFERS - 1 on a board with many serial ports
 TRAJECTORY_COLUMNS = ("time", "t", "north", "east", "down", "vn", "ve", "vd", "yaw", "roll", "pitch", "armed",
