@@ -217,6 +217,12 @@ def param_answered(c: Any, name: str = "FS_GCS_ENABLE", timeout: float = 1.0) ->
     return c.recv_match(type="PARAM_VALUE", blocking=True, timeout=timeout) is not None
 
 
+def signed_on_wire(m: Any) -> bool:
+    """Whether the packet carried a signature at all. get_signed() is true only for a signature checked against
+    the client's key, so with no key it is false for a signed packet too."""
+    return bool(m.get_msgbuf()[2] & mav.MAVLINK_IFLAG_SIGNED)
+
+
 def until_signed(c: Any, on: bool, timeout: float = 3.0) -> None:
     """Wait for a heartbeat signed with KEY (on) or unsigned (off): what the copter sends shows its signing."""
     use_key(c, KEY if on else None)
@@ -225,7 +231,9 @@ def until_signed(c: Any, on: bool, timeout: float = 3.0) -> None:
         left = deadline - time.monotonic()
         assert left > 0, f"no {'signed' if on else 'unsigned'} heartbeat"
         hb = c.recv_match(type="HEARTBEAT", blocking=True, timeout=left)
-        if hb is not None and hb.get_signed() is on:
+        if hb is None:
+            continue
+        if (hb.get_signed() if on else not signed_on_wire(hb)):
             return
 
 
@@ -284,7 +292,7 @@ def test_setup_signing_refused_while_armed(mesh: Mesh) -> None:
         send(c, mav.MAV_CMD_DO_SET_MODE, 1, 9)  # still unsigned and obeyed: no key was taken
         assert ack(c, mav.MAV_CMD_DO_SET_MODE).result == mav.MAV_RESULT_ACCEPTED
         hb = c.recv_match(type="HEARTBEAT", blocking=True, timeout=3)
-        assert hb is not None and not hb.get_signed()
+        assert hb is not None and not signed_on_wire(hb)
     finally:
         c.close()
 
