@@ -22,7 +22,7 @@ import random
 import socket
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,14 +31,14 @@ import zenoh
 
 from common import credentials
 from common.config import ConfigError, env_name, from_namespace, option
-from common.keys import STREAMS, Congestion, Keys, Priority, QoS, Stream, check_vehicle, wrong_sender
+from common.keys import STREAMS, Congestion, Keys, Priority, QoS, Service, Stream, check_vehicle, wrong_sender
 from common.messages import Header, Message, decode, encode
 
 log = logging.getLogger("omnirace.bus")
 
 # Slots of the embedded peer mesh: one fixed loopback port per service, then a few for short-lived tools (spy,
 # record, replay, command, tests), which take the first free one so that two tools find each other too.
-NODE_SLOTS = ("capture", "handpose", "gesture", "arbiter", "flightlink", "sim", "pilot", "recorder")
+NODE_SLOTS = tuple(s.value for s in Service)
 TOOL_SLOTS = 6
 MESH_SIZE = len(NODE_SLOTS) + TOOL_SLOTS
 DEFAULT_PORT_BASE = 7450
@@ -418,6 +418,23 @@ class Bus:
         self._subs.append(sub)
         self._start_worker(name or f"sub-{stream.value}", sub.handler, key, spec.payload, handler,
                            per_sender=bool(spec.sender_field))
+
+    def watch_alive(self, services: Iterable[str], on_change: Callable[[str, bool], None]) -> None:
+        """Call `on_change(service, alive)` when one of `services` appears on the bus (its liveliness token) or
+        goes (a dead process at once, a hung one after the lease); those alive already are reported at once."""
+        wanted = {str(s) for s in services}
+        keys, counters, logger = self.keys, self.counters, self.log
+
+        def on(sample: zenoh.Sample) -> None:
+            kind, name = keys.parse(str(sample.key_expr))
+            if kind != "alive" or name not in wanted:
+                return
+            try:
+                on_change(name, sample.kind == zenoh.SampleKind.PUT)
+            except Exception as e:  # a handler bug must not end the watch
+                counters.error(logger, f"liveliness of {name}", e)
+
+        self._subs.append(self.session.liveliness().declare_subscriber(keys.all_alive, on, history=True))
 
     def _start_worker(self, name: str, channel: Any, key: str, msg_type: type[Message], handler: Callable,
                       per_sender: bool = False) -> None:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import enum
-import logging
 import os
 import types
 import typing
@@ -158,6 +157,36 @@ def from_namespace(cls: type[C], ns: argparse.Namespace | None = None, environ: 
     return cfg
 
 
+def _env_text(v: Any) -> str:
+    if v is None:
+        return "none"
+    if isinstance(v, enum.Enum):
+        return str(v.value)
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, tuple):
+        return ",".join(_env_text(x) for x in v)
+    return str(v)
+
+
+def to_environ(cfg: Any, changed_only: bool = False) -> dict[str, str]:
+    """The `OMNIRACE_*` variables that make `from_namespace` build `cfg` again: how a launcher hands its
+    configuration to a child process. `changed_only`: only the settings that differ from their defaults."""
+    out: dict[str, str] = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            out.update(to_environ(v, changed_only))
+            continue
+        if changed_only:
+            default = f.default if f.default is not dataclasses.MISSING else (
+                f.default_factory() if f.default_factory is not dataclasses.MISSING else dataclasses.MISSING)
+            if v == default:
+                continue
+        out[env_name(f.name)] = _env_text(v)
+    return out
+
+
 def parser_for(cls: type, prog: str, description: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(p, cls)
@@ -199,6 +228,3 @@ def _find(cfg: Any, name: str) -> Any:
                 pass
     raise KeyError(name)
 
-
-def log_config(logger: logging.Logger, cfg: Any) -> None:
-    logger.info("config: %s", describe(cfg))

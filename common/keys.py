@@ -1,4 +1,5 @@
-"""Every key expression of the system and its QoS (ARCHITECTURE §2). Nothing else builds key strings.
+"""Every key expression of the system and its QoS, and the names of the services that use them. Nothing else
+builds key strings or lists the services.
 
 Pure: no zenoh import; `common.bus` maps `QoS` onto zenoh's options.
 """
@@ -37,6 +38,31 @@ class QoS:
 
 LATEST_ONLY = QoS(Congestion.DROP, Priority.DATA, express=True, latest_only=True, reliable=False)
 CONTROL = QoS(Congestion.BLOCK, Priority.INTERACTIVE_HIGH, express=True, latest_only=False, reliable=True)
+
+
+class Service(enum.StrEnum):
+    """Every process with a name on the bus: service = package (services/<name>) = console command (`omnirace
+    <name>`) = compose service = its liveliness token and status key. Listed in pipeline order."""
+
+    CAPTURE = "capture"
+    HANDPOSE = "handpose"
+    GESTURE = "gesture"
+    ARBITER = "arbiter"
+    FLIGHTLINK = "flightlink"
+    SIM = "sim"
+    PILOT = "pilot"
+    RECORDER = "recorder"
+    DASHBOARD = "dashboard"
+
+    @property
+    def rig(self) -> bool:
+        """A stand-in or test rig (the simulated copter, the scripted pilot), never part of a flight deployment."""
+        return self in (Service.SIM, Service.PILOT)
+
+
+# A flight deployment's services, in the order `omnirace run` starts them (the autopilot's stand-in first).
+PERCEPTION = (Service.CAPTURE, Service.HANDPOSE, Service.GESTURE)
+PIPELINE = (*PERCEPTION, Service.ARBITER, Service.FLIGHTLINK)
 
 
 class Stream(enum.StrEnum):

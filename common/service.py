@@ -13,7 +13,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import zenoh
@@ -62,6 +62,10 @@ class ServiceContext:
 
     def subscribe(self, stream: Stream, handler: Callable[[Any], None]) -> None:
         self.bus.subscribe(stream, handler)
+
+    def watch_alive(self, services: Iterable[str], on_change: Callable[[str, bool], None]) -> None:
+        """`on_change(service, alive)` whenever one of `services` appears or goes (see `Bus.watch_alive`)."""
+        self.bus.watch_alive(services, on_change)
 
     def next_seq(self) -> int:
         with self._seq_lock:
