@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo run test lint models schemas bench clean
+.PHONY: demo run test lint models schemas bench clean browser
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -28,9 +28,23 @@ run: models
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
-test: models lint
+# the tests mostly wait on processes and timers, so more workers than cores finish sooner
+TEST_WORKERS ?= 4
+
+test: models lint browser
 	$(BIN)/omnirace schemas --check
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -n $(TEST_WORKERS) --dist worksteal
+
+# Debian's Chromium for the dashboard's browser test (tests/test_dashboard_browser.py, which skips without it).
+# Installed with apt-get where that is possible (root, apt available); elsewhere one line says how, and the
+# tests run without it.
+browser:
+	@if [ -x /usr/bin/chromium ]; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	  apt-get install -y --no-install-recommends chromium || \
+	  { apt-get update && apt-get install -y --no-install-recommends chromium; } || \
+	  echo "browser: apt-get could not install chromium: the browser test will be skipped"; \
+	else echo "browser: no /usr/bin/chromium (Debian: sudo apt-get install chromium): the browser test will be skipped"; fi
 
 schemas: $(STAMP)
 	$(BIN)/omnirace schemas --write

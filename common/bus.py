@@ -302,7 +302,6 @@ class Counters:
         self.rejected = 0
         self.errors = 0
         self.last_error = ""
-        self._burst_start = 0.0
         self._burst_last = 0.0
         self._burst_count = 0
 
@@ -321,7 +320,6 @@ class Counters:
             previous = self._burst_count
             if new_burst:
                 self._burst_count = 0
-                self._burst_start = now
             self._burst_count += 1
             self._burst_last = now
         if new_burst:
@@ -386,87 +384,96 @@ class Publisher:
             self._counters.add(published=1)
 
 
-class Bus:
-    """A session plus the typed helpers of one process. Subscriptions run their handler on a worker thread."""
+class Receiver:
+    """One subscription's receive path, the same on every transport: count the sample, decode it, refuse one whose
+    times cannot be believed or (on a stream with one key per sender) that claims another sender than its key, and
+    call the handler. A bad payload is counted as rejected, a handler's exception as an error; neither ends the
+    subscription."""
 
-    def __init__(self, session: zenoh.Session, cfg: BusConfig, counters: Counters | None = None,
-                 logger: logging.Logger | None = None):
-        self.session = session
+    def __init__(self, key: str, msg_type: type[Message], handler: Callable[[Any], None], counters: Counters,
+                 logger: logging.Logger, max_skew: float, per_sender: bool = False):
+        self.key = key
+        self.msg_type = msg_type
+        self.handler = handler
+        self.counters = counters
+        self.log = logger
+        self.max_skew = max_skew
+        self.per_sender = per_sender
+
+    def __call__(self, payload: Any, key_expr: Any = None) -> None:
+        """`payload`: the bytes, or a transport's buffer with `to_bytes()` (read here: one that cannot be read is
+        the payload's fault). `key_expr`: the key it came on, which a per-sender stream checks the sender against."""
+        counters, key = self.counters, self.key
+        counters.add(received=1)
+        try:
+            data = payload if isinstance(payload, bytes) else payload.to_bytes()
+            msg = decode(data, self.msg_type)
+            why = untimely(msg.header, time.time(), self.max_skew)
+            if self.per_sender and not why:
+                why = wrong_sender(str(key_expr), msg)
+        except Exception as e:  # decode raises MessageError only; anything else is still the payload's
+            counters.reject(self.log, key, str(e) or type(e).__name__)
+            return
+        if why:
+            counters.reject(self.log, key, why)
+            return
+        try:
+            self.handler(msg)
+        except Exception as e:  # a handler bug must not kill the stream
+            counters.error(self.log, f"handler of {key}", e)
+
+
+class Transport:
+    """What the service runtime needs of a bus, whatever carries the bytes: typed publishers, subscriptions whose
+    handlers run on worker threads through `Receiver`, liveliness watching, and the workers' health.
+
+    `Bus` is the Zenoh transport; `common.memory.MemoryBus` carries the same encoded payloads inside one process,
+    for tests of a service's shell.
+    """
+
+    def __init__(self, cfg: BusConfig, counters: Counters | None = None, logger: logging.Logger | None = None):
         self.cfg = cfg
         self.keys = cfg.keys
         self.counters = counters or Counters()
         self.log = logger or log
         self._threads: list[threading.Thread] = []
-        self._subs: list[Any] = []
-        self.closing = False  # set by the runtime before it closes the session: workers may end from then on
+        self.closing = False  # set by the runtime before it closes the transport: workers may end from then on
 
-    def publisher(self, stream: Stream, sender: str = "") -> Publisher:
-        """`sender`: who publishes, for a stream with one key per sender (Command: its source)."""
-        spec = STREAMS[stream]
-        return Publisher(self.session, self.keys.publication(stream, sender), spec.payload, spec.qos, self.counters)
+    def publisher(self, stream: Stream, sender: str = "") -> Any:
+        """A typed publisher of `stream` (`put(msg)`); `sender`: who publishes, for a stream with one key per
+        sender (Command: its source)."""
+        raise NotImplementedError
 
     def subscribe(self, stream: Stream, handler: Callable[[Any], None], *, name: str | None = None) -> None:
         """Decode each sample of `stream` and call `handler(msg)` on a worker thread.
 
-        Latest-only streams keep one sample (RingChannel(1)): while the handler works, newer samples replace
-        older ones, so a slow consumer sees the newest and never a queue. Bad payloads are counted and dropped.
+        Latest-only streams keep one sample: while the handler works, newer samples replace older ones, so a slow
+        consumer sees the newest and never a queue. Reliable streams are delivered in order. Bad payloads are
+        counted and dropped.
         """
-        spec = STREAMS[stream]
-        key = self.keys.stream(stream)
-        channel = zenoh.handlers.RingChannel(1) if spec.qos.latest_only else zenoh.handlers.FifoChannel(64)
-        sub = self.session.declare_subscriber(key, channel)
-        self._subs.append(sub)
-        self._start_worker(name or f"sub-{stream.value}", sub.handler, key, spec.payload, handler,
-                           per_sender=bool(spec.sender_field))
+        raise NotImplementedError
 
     def watch_alive(self, services: Iterable[str], on_change: Callable[[str, bool], None]) -> None:
         """Call `on_change(service, alive)` when one of `services` appears on the bus (its liveliness token) or
-        goes (a dead process at once, a hung one after the lease); those alive already are reported at once."""
-        wanted = {str(s) for s in services}
-        keys, counters, logger = self.keys, self.counters, self.log
+        goes; those alive already are reported at once."""
+        raise NotImplementedError
 
-        def on(sample: zenoh.Sample) -> None:
-            kind, name = keys.parse(str(sample.key_expr))
-            if kind != "alive" or name not in wanted:
-                return
-            try:
-                on_change(name, sample.kind == zenoh.SampleKind.PUT)
-            except Exception as e:  # a handler bug must not end the watch
-                counters.error(logger, f"liveliness of {name}", e)
+    def receiver(self, stream: Stream, handler: Callable[[Any], None]) -> Receiver:
+        spec = STREAMS[stream]
+        return Receiver(self.keys.stream(stream), spec.payload, handler, self.counters, self.log,
+                        self.cfg.max_clock_skew, per_sender=bool(spec.sender_field))
 
-        self._subs.append(self.session.liveliness().declare_subscriber(keys.all_alive, on, history=True))
+    def _report_alive(self, wanted: set[str], on_change: Callable[[str, bool], None], key: str, alive: bool) -> None:
+        """One liveliness token of `key` appeared or went: tell `on_change` if it is one of the `wanted` services."""
+        kind, name = self.keys.parse(key)
+        if kind != "alive" or name not in wanted:
+            return
+        try:
+            on_change(name, alive)
+        except Exception as e:  # a handler bug must not end the watch
+            self.counters.error(self.log, f"liveliness of {name}", e)
 
-    def _start_worker(self, name: str, channel: Any, key: str, msg_type: type[Message], handler: Callable,
-                      per_sender: bool = False) -> None:
-        """`per_sender`: the stream has one key per sender, so each sample's key must match who it claims to be."""
-        counters, logger, skew = self.counters, self.log, self.cfg.max_clock_skew
-
-        def loop() -> None:
-            while True:
-                try:
-                    sample = channel.recv()
-                except zenoh.ZError:
-                    return  # the session closed: the service is stopping
-                except Exception as e:  # not a closed channel: count it and keep the stream
-                    counters.error(logger, f"receive on {key}", e)
-                    continue
-                counters.add(received=1)
-                try:
-                    msg = decode(sample.payload.to_bytes(), msg_type)
-                    why = untimely(msg.header, time.time(), skew)
-                    if per_sender and not why:
-                        why = wrong_sender(str(sample.key_expr), msg)
-                except Exception as e:  # decode raises MessageError only; anything else is still the payload's
-                    counters.reject(logger, key, str(e) or type(e).__name__)
-                    continue
-                if why:
-                    counters.reject(logger, key, why)
-                    continue
-                try:
-                    handler(msg)
-                except Exception as e:  # a handler bug must not kill the stream
-                    counters.error(logger, f"handler of {key}", e)
-
+    def _spawn(self, name: str, loop: Callable[[], None]) -> None:
         t = threading.Thread(target=loop, name=name, daemon=True)
         t.start()
         self._threads.append(t)
@@ -481,6 +488,58 @@ class Bus:
         deadline = time.monotonic() + timeout
         for t in self._threads:
             t.join(max(0.0, deadline - time.monotonic()))
+
+
+class Bus(Transport):
+    """A Zenoh session plus the typed helpers of one process. Subscriptions run their handler on a worker thread."""
+
+    def __init__(self, session: zenoh.Session, cfg: BusConfig, counters: Counters | None = None,
+                 logger: logging.Logger | None = None):
+        super().__init__(cfg, counters, logger)
+        self.session = session
+        self._subs: list[Any] = []
+
+    def publisher(self, stream: Stream, sender: str = "") -> Publisher:
+        spec = STREAMS[stream]
+        return Publisher(self.session, self.keys.publication(stream, sender), spec.payload, spec.qos, self.counters)
+
+    def subscribe(self, stream: Stream, handler: Callable[[Any], None], *, name: str | None = None) -> None:
+        # latest-only: RingChannel(1), where a newer sample replaces the one not taken yet
+        spec = STREAMS[stream]
+        key = self.keys.stream(stream)
+        channel = zenoh.handlers.RingChannel(1) if spec.qos.latest_only else zenoh.handlers.FifoChannel(64)
+        sub = self.session.declare_subscriber(key, channel)
+        self._subs.append(sub)
+        self._start_worker(name or f"sub-{stream.value}", sub.handler, key, spec.payload, handler,
+                           per_sender=bool(spec.sender_field))
+
+    def watch_alive(self, services: Iterable[str], on_change: Callable[[str, bool], None]) -> None:
+        """See `Transport.watch_alive`: a dead process goes at once, a hung one after the lease."""
+        wanted = {str(s) for s in services}
+
+        def on(sample: zenoh.Sample) -> None:
+            self._report_alive(wanted, on_change, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+        self._subs.append(self.session.liveliness().declare_subscriber(self.keys.all_alive, on, history=True))
+
+    def _start_worker(self, name: str, channel: Any, key: str, msg_type: type[Message], handler: Callable,
+                      per_sender: bool = False) -> None:
+        """`per_sender`: the stream has one key per sender, so each sample's key must match who it claims to be."""
+        counters, logger = self.counters, self.log
+        receive = Receiver(key, msg_type, handler, counters, logger, self.cfg.max_clock_skew, per_sender)
+
+        def loop() -> None:
+            while True:
+                try:
+                    sample = channel.recv()
+                except zenoh.ZError:
+                    return  # the session closed: the service is stopping
+                except Exception as e:  # not a closed channel: count it and keep the stream
+                    counters.error(logger, f"receive on {key}", e)
+                    continue
+                receive(sample.payload, sample.key_expr if per_sender else None)
+
+        self._spawn(name, loop)
 
 
 @contextlib.contextmanager

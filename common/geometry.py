@@ -1,4 +1,5 @@
-"""Rotations shared by the palm pose, the synthetic hand and the virtual pilot (pure numpy).
+"""Rotations and angles shared by the palm pose, the synthetic hand, the arbiter's CONTROL mapping, the virtual
+pilot and the simulated copter (pure numpy).
 
 Conventions: right-handed frames; `rpy_to_matrix` is the aerospace Z-Y-X sequence, R = Rz(yaw) Ry(pitch) Rx(roll);
 quaternions are (w, x, y, z) with w >= 0.
@@ -75,11 +76,8 @@ def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
     )
 
 
-def is_rotation(r: np.ndarray, tol: float = 1e-6) -> bool:
-    r = np.asarray(r, dtype=np.float64)
-    return r.shape == (3, 3) and bool(np.allclose(r.T @ r, np.eye(3), atol=tol)) and abs(np.linalg.det(r) - 1) < tol
-
-
 def wrap_angle(a: float) -> float:
-    """An angle in (-pi, pi]."""
-    return math.atan2(math.sin(a), math.cos(a))
+    """An angle in (-pi, pi], the range ArduPilot's own wrap_PI gives (so the simulated copter's yaw agrees)."""
+    w = math.atan2(math.sin(a), math.cos(a))
+    # atan2 gives -pi as well when the sine rounds to -0.0 or below; a half turn is one angle, named once
+    return math.pi if w == -math.pi else w

@@ -164,10 +164,6 @@ class Keys:
         return f"{self.prefix}/alive/*"
 
     @property
-    def all_status(self) -> str:
-        return f"{self.prefix}/status/*"
-
-    @property
     def everything(self) -> str:
         return f"{self.prefix}/**"
 
@@ -239,7 +235,7 @@ def payload_for_key(key: str) -> type[Message] | None:
 
 
 def key_table() -> list[tuple[str, str, str]]:
-    """(key template, payload, behaviour) rows of ARCHITECTURE §2, for documentation."""
+    """(key template, payload, behaviour) rows: the key table of docs/design.md, Keys and QoS."""
     prefix = f"{ROOT}/<vehicle>"
     rows = [(f"{prefix}/{s.stream.value}" + (f"/<{s.sender_field}>" if s.sender_field else ""), s.payload.SCHEMA,
              s.behaviour) for s in STREAMS.values()]

@@ -243,7 +243,7 @@ class Intrinsics(msgspec.Struct, kw_only=True):
 
 
 class PalmPose(msgspec.Struct, kw_only=True):
-    """The palm frame of ARCHITECTURE §5 in the camera frame (x right, y down, z forward).
+    """The palm frame (docs/design.md, Gestures) in the camera frame (x right, y down, z forward).
 
     Angles in radians. `valid` is false with a `reason` when the points were degenerate; the other fields are
     then zeros and must not be used.

@@ -1,12 +1,11 @@
-"""`omnirace record` and `omnirace replay`: every message with its time, in an MCAP file.
+"""Recordings: every message with its time, in an MCAP file; the writer of `omnirace record` and the reader of
+`omnirace replay` and of the race evaluation. One module owns the file's layout, because the reader's tolerance
+of a cut-short file rests on how the writer lays it out.
 
 Each key becomes an MCAP channel (topic = the key, message encoding `msgpack`, schema = the JSON Schema generated
 from the struct, so Foxglove and the `mcap` CLI can list and inspect it). The payload bytes are kept exactly as
 they crossed the bus, malformed ones included; log time is the receive time, publish time the message's own
-capture time when it has one. Replay publishes the same bytes on the same keys (optionally of another vehicle)
-with each key's QoS, at the recorded rate or scaled by --speed; never the recorded commands unless asked
-(`--include-commands`), and then as a new sender's: fresh headers, a new session, new command ids, so that a
-live flightlink takes them for what they are, not for the operator's consent it once had.
+capture time when it has one.
 
 A recording must survive its recorder's death (kill -9, power cut of the laptop's process, OOM): the writer closes
 an MCAP chunk and hands it to the OS at least every `FLUSH_INTERVAL_S` and whenever it reaches `CHUNK_BYTES`, and
@@ -17,18 +16,12 @@ MCAP prefix that describes itself up to its last complete chunk. The reader goes
 
 from __future__ import annotations
 
-import argparse
 import heapq
 import io
 import json
 import logging
 import os
-import queue
-import secrets
-import signal
 import struct
-import sys
-import threading
 import time
 import warnings
 from collections.abc import Callable, Iterator
@@ -37,8 +30,6 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-import msgspec
-import zenoh
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.records import Channel as McapChannel
@@ -48,25 +39,11 @@ from mcap.records import Schema as McapSchema
 from mcap.stream_reader import breakup_chunk
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
-from common.bus import BusConfig, declare_raw_publisher, schema_of, tool_session
-from common.config import ConfigError, add_arguments, from_namespace
-from common.keys import STREAMS, Stream, payload_for_key, stream_of
-from common.messages import (
-    BY_SCHEMA,
-    Command,
-    Header,
-    Message,
-    MessageError,
-    decode,
-    encode,
-    json_schema,
-    new_header,
-    new_session_id,
-)
+from common.keys import STREAMS, Stream, payload_for_key
+from common.messages import BY_SCHEMA, Message, MessageError, decode, json_schema
 
 log = logging.getLogger("omnirace.record")
 MESSAGE_ENCODING = "msgpack"
-REPLAY_STAGE = "replay"
 MAX_MCAP_NS = 2**63 - 1  # MCAP times are unsigned 64-bit nanoseconds; keep clear of the top bit
 # a recorder killed outright loses at most the messages of the last interval (plus those still in its queue)
 FLUSH_INTERVAL_S = 0.5
@@ -300,205 +277,3 @@ def read_messages(path: Path, stream: Stream | None = None) -> Iterator[tuple[fl
             yield rec.log_time_ns / 1e9, rec.key, decode(rec.payload, msg_type)
         except MessageError:
             continue
-
-
-def _bus(prog: str, description: str) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=prog, description=description)
-    add_arguments(p, BusConfig)
-    return p
-
-
-def cmd_record(argv: list[str]) -> int:
-    p = _bus("omnirace record", "Record every message matching KEYEXPR, with its time, into an MCAP file.")
-    p.add_argument("keyexpr", nargs="?", default="**", help="relative to the vehicle unless it starts with omnirace/ "
-                   "(default: ** = everything of the vehicle)")
-    p.add_argument("--out", type=Path, required=True, help="the .mcap file to write")
-    p.add_argument("--duration", type=float, default=0.0, help="stop after S seconds (default: until Ctrl-C)")
-    p.add_argument("--count", type=int, default=0, help="stop after N messages")
-    ns = p.parse_args(argv)
-    try:
-        cfg = from_namespace(BusConfig, ns)
-    except ConfigError as e:
-        p.exit(2, f"omnirace record: bad config: {e}\n")
-    key = cfg.keys.resolve(ns.keyexpr)
-    ns.out.parent.mkdir(parents=True, exist_ok=True)
-    q: queue.Queue[Recorded] = queue.Queue()  # unbounded on purpose: a recorder keeps everything
-
-    def on_sample(sample: zenoh.Sample) -> None:
-        q.put(Recorded(str(sample.key_expr), schema_of(sample.encoding), sample.payload.to_bytes(), time.time_ns()))
-
-    rec = Recorder(ns.out)
-    deadline = time.monotonic() + ns.duration if ns.duration > 0 else None
-    stop = threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        # the launchers stop a tool with SIGTERM: close the file as Ctrl-C does rather than leave it cut short
-        signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    failed = 0
-
-    def write(r: Recorded) -> None:
-        nonlocal failed
-        try:
-            rec.write(r)
-        except Exception as e:  # one sample the file cannot take must not end the recording
-            failed += 1
-            if failed == 1 or failed % 100 == 0:
-                log.warning("could not record a sample of %s (%d so far): %s", r.key, failed, e)
-
-    def idle_flush() -> None:
-        nonlocal failed
-        try:
-            rec.flush_if_due()
-        except OSError as e:  # a full disk: keep listening, the next flush may find room
-            failed += 1
-            log.warning("could not flush %s: %s", ns.out, e)
-    try:
-        with tool_session(cfg, wait=0.5) as session:
-            session.declare_subscriber(key, on_sample)
-            sys.stderr.write(f"recording {key} to {ns.out} (Ctrl-C stops)\n")
-            while not stop.is_set():
-                if deadline is not None and time.monotonic() >= deadline:
-                    break
-                if ns.count and rec.count >= ns.count:
-                    break
-                try:
-                    r = q.get(timeout=0.1)
-                except queue.Empty:
-                    idle_flush()
-                    continue
-                write(r)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        while not q.empty() and not (ns.count and rec.count >= ns.count):
-            write(q.get_nowait())
-        rec.close()
-    bad = f" ({rec.undecodable} of them not valid messages)" if rec.undecodable else ""
-    lost = f"; {failed} could not be written" if failed else ""
-    sys.stderr.write(f"recorded {rec.count} messages to {ns.out}{bad}{lost}\n")
-    return 0
-
-
-def cmd_replay(argv: list[str]) -> int:
-    p = _bus("omnirace replay", "Publish a recording again, on the same keys, at the recorded rate.")
-    p.add_argument("file", type=Path, help="an .mcap file written by omnirace record")
-    p.add_argument("--speed", type=float, default=1.0, help="time scale (2 = twice as fast; 0 = as fast as possible)")
-    p.add_argument("--keep-vehicle", action="store_true", help="publish on the recorded vehicle's keys instead of --vehicle's")
-    p.add_argument("--retime", action="store_true",
-                   help="shift every message's header times to now (the services drop old messages as stale; "
-                        "use this to feed a live pipeline)")
-    p.add_argument("--only", nargs="+", metavar="STREAM", choices=[s.value for s in Stream],
-                   help="replay only these streams (e.g. --only hand: feed a live pipeline the recorded operator)")
-    p.add_argument("--include-commands", action="store_true",
-                   help="also publish the recorded commands, as a new sender (fresh headers, a new session, new "
-                        "command ids); a live flightlink still refuses their arm, take-off and flight, which "
-                        "carry the recorded control epoch")
-    ns = p.parse_args(argv)
-    try:
-        cfg = from_namespace(BusConfig, ns)
-    except ConfigError as e:
-        p.exit(2, f"omnirace replay: bad config: {e}\n")
-    if not ns.file.is_file():
-        p.exit(2, f"omnirace replay: {ns.file}: no such file\n")
-    pubs: dict[str, Any] = {}
-    n = 0
-    skipped = 0
-    commands = CommandRewriter()
-    recording = Recording(ns.file)
-    try:
-        with tool_session(cfg) as session:
-            t0_rec = t0_wall = None
-            for rec in recording:
-                if ns.only and stream_of(rec.key) not in ns.only:
-                    continue
-                is_command = _payload_type(rec) is Command
-                if is_command and not ns.include_commands:
-                    skipped += 1
-                    continue
-                key = rec.key if ns.keep_vehicle else cfg.keys.retarget(rec.key)
-                if key not in pubs:
-                    pubs[key] = _publisher(session, key, rec.schema)
-                if t0_rec is None:
-                    t0_rec, t0_wall = rec.log_time_ns, time.monotonic()
-                if ns.speed > 0:
-                    due = t0_wall + (rec.log_time_ns - t0_rec) / 1e9 / ns.speed
-                    delay = due - time.monotonic()
-                    if delay > 0:
-                        time.sleep(delay)
-                payload = rec.payload
-                if is_command:
-                    payload = commands.rewrite(payload)
-                elif ns.retime:
-                    payload = _retimed(rec, time.time() - rec.log_time_ns / 1e9)
-                pubs[key].put(payload)
-                n += 1
-    except KeyboardInterrupt:
-        pass
-    except RecordingError as e:
-        sys.stderr.write(f"omnirace replay: {e}\n")
-        return 1
-    if recording.truncated:
-        sys.stderr.write(f"omnirace replay: {recording.describe()}\n")
-    if recording.damaged:
-        sys.stderr.write(f"omnirace replay: skipped {recording.damaged} damaged records of {ns.file}\n")
-    if skipped:
-        sys.stderr.write(f"skipped {skipped} recorded commands (--include-commands publishes them as a new sender)\n")
-    sys.stderr.write(f"replayed {n} messages from {ns.file}\n")
-    return 0
-
-
-def _payload_type(rec: Recorded) -> type[Message] | None:
-    return BY_SCHEMA.get(rec.schema or "") or payload_for_key(rec.key)
-
-
-class CommandRewriter:
-    """Recorded commands re-issued by this replay: its own session, a rising seq, fresh times, new command ids.
-
-    A receiver that remembers the recorded sender's session, seq or command ids, or that checks the time, sees a
-    new sender and new actions, never the recorded ones repeated; the recorded control epoch stays, so the
-    vehicle's consent is not forged either. A payload that does not decode goes out as it was (receivers refuse it).
-    """
-
-    def __init__(self, session: int | None = None, first_id: int | None = None):
-        self.session = new_session_id() if session is None else session
-        self.seq = 0
-        self._ids: dict[tuple[str, int, int], int] = {}
-        # drawn, not 1: a receiver that keys the ids it has executed by source alone must not take a replayed
-        # action for one it already did
-        self._next_id = secrets.randbelow(2**31) + 1 if first_id is None else first_id
-
-    def rewrite(self, payload: bytes) -> bytes:
-        try:
-            cmd = decode(payload, Command)
-        except MessageError:
-            return payload
-        command_id = 0
-        if cmd.command_id:
-            recorded = (cmd.source.value, cmd.session, cmd.command_id)
-            command_id = self._ids.get(recorded, 0)
-            if not command_id:
-                command_id = self._ids[recorded] = self._next_id
-                self._next_id += 1
-        self.seq += 1
-        return encode(msgspec.structs.replace(cmd, header=new_header(REPLAY_STAGE, self.seq), session=self.session,
-                                              command_id=command_id))
-
-
-def _retimed(rec: Recorded, shift_s: float) -> bytes:
-    """The payload with its header times moved by `shift_s`; a payload that does not decode stays as it was."""
-    msg_type = _payload_type(rec)
-    if msg_type is None:
-        return rec.payload
-    try:
-        msg = decode(rec.payload, msg_type)
-    except MessageError:
-        return rec.payload
-    h = msg.header
-    msg.header = Header(version=h.version, seq=h.seq, capture_time=h.capture_time + shift_s,
-                        stamps={k: v + shift_s for k, v in h.stamps.items()})
-    return encode(msg)
-
-
-def _publisher(session: zenoh.Session, key: str, schema: str | None) -> Any:
-    msg_type = BY_SCHEMA.get(schema or "") or payload_for_key(key)
-    spec = next((s for s in STREAMS.values() if s.payload is msg_type), None)
-    return declare_raw_publisher(session, key, msg_type, spec.qos if spec else None)

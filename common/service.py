@@ -1,8 +1,12 @@
 """The runtime every service shares: session, liveliness token, status queryable, signals, clean stop.
 
-A service's `main.py` loads its config and calls `run_service(name, cfg, setup)`. `setup(ctx)` declares its
-subscriptions and loops through `ctx`; it may raise `StartupError` for a missing camera, model or device,
-which stops the process with one line and exit code 1. SIGTERM or SIGINT closes everything within a second.
+A service's `main.py` loads its config and calls `run_service(name, cfg, bus_cfg, setup)`. `setup(ctx)` gets a
+`ServiceContext`: it declares its subscriptions, publishers and loops through it; it may raise `StartupError`
+for a missing camera, model or device, which stops the process with one line and exit code 1. SIGTERM or SIGINT
+closes everything within a second.
+
+The context is the seam between a service's shell and its transport: `run_service` builds it on the Zenoh bus,
+`common.memory.MemoryMesh` on an in-memory one, so a shell's logic is tested without processes.
 """
 
 from __future__ import annotations
@@ -14,14 +18,16 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
-from typing import Any
+from contextlib import AbstractContextManager
+from typing import Any, Protocol
 
 import zenoh
 
-from common.bus import Bus, BusConfig, Counters, Publisher, open_session
+from common.bus import Bus, BusConfig, Counters, Transport, open_session
 from common.config import describe
-from common.keys import Stream
-from common.messages import ServiceState, ServiceStatus, encode, new_header
+from common.keys import Keys, Stream
+from common.messages import Message, ServiceState, ServiceStatus, encode, new_header
+from common.pacing import Steady
 
 LOG_FORMAT = "%(asctime)s %(levelname)-7s %(name)s: %(message)s"
 WATCHDOG_PERIOD_S = 0.5
@@ -36,13 +42,121 @@ def setup_logging(level: str | int | None = None) -> None:
     logging.basicConfig(level=level, format=LOG_FORMAT, stream=sys.stderr, force=True)
 
 
-class ServiceContext:
-    """What a service's setup gets: the bus, a stop event, loops that end with the service, its status."""
+class Outlet(Protocol):
+    """A typed publisher of one stream, on whatever transport."""
 
-    def __init__(self, name: str, cfg: Any, bus: Bus, stop: threading.Event, log: logging.Logger):
+    key: str
+
+    @property
+    def matching(self) -> bool: ...
+
+    def wait_matched(self, timeout: float) -> bool: ...
+
+    def put(self, msg: Message) -> None: ...
+
+
+class SteadyOutlet(Protocol):
+    """A stream that never falls silent (see `RuntimeContext.steady`)."""
+
+    @property
+    def held_back(self) -> int: ...
+
+    def changed(self) -> None: ...
+
+
+class ServiceContext(Protocol):
+    """What a service's setup sees of the runtime, whichever transport is under it."""
+
+    name: str
+    cfg: Any
+    log: logging.Logger
+    stop: threading.Event
+    counters: Counters
+    keys: Keys
+
+    def publisher(self, stream: Stream, sender: str = "") -> Outlet: ...
+
+    def subscribe(self, stream: Stream, handler: Callable[[Any], None]) -> None: ...
+
+    def watch_alive(self, services: Iterable[str], on_change: Callable[[str, bool], None]) -> None: ...
+
+    def steady(self, stream: Stream, sender: str, period_s: float, max_hz: float, burst: int,
+               make_message: Callable[[], Message], lock: AbstractContextManager[Any] | None = None,
+               name: str | None = None) -> SteadyOutlet: ...
+
+    def thread(self, fn: Callable[[], None], name: str) -> threading.Thread: ...
+
+    def every(self, period_s: float, fn: Callable[[], None], name: str) -> threading.Thread: ...
+
+    def on_stop(self, fn: Callable[[], None]) -> None: ...
+
+    def status_details(self, fn: Callable[[], dict[str, Any]]) -> None: ...
+
+    def next_seq(self) -> int: ...
+
+
+class SteadyPublisher:
+    """One stream published at least every `period_s`, at once when its content changes, and never more than
+    `max_hz` a second on average (bursts of `burst`): the schedule is `common.pacing.Steady`.
+
+    Every publication is a fresh `make_message()` (a new header: receivers refuse a repeated seq), made under
+    `lock`, which the service holds while it changes what that message says. The period counts every
+    publication, whatever sent it: a stream that changes often has nothing to repeat. A change the rate cap
+    holds back goes out from this publisher's own thread as soon as it has a token.
+    """
+
+    def __init__(self, ctx: RuntimeContext, outlet: Outlet, schedule: Steady, make_message: Callable[[], Message],
+                 lock: AbstractContextManager[Any], name: str):
+        self._ctx = ctx
+        self._outlet = outlet
+        self._schedule = schedule
+        self._make = make_message
+        self.lock = lock
+        self.name = name
+        self._wake = threading.Event()
+        ctx.on_stop(self._wake.set)
+        ctx.thread(self._run, name)
+
+    @property
+    def held_back(self) -> int:
+        """Changes that had to wait for the rate cap, in all."""
+        return self._schedule.held_back
+
+    def changed(self) -> None:
+        """What the message says changed: publish now, or as soon as the rate cap allows (from the thread)."""
+        with self.lock:
+            was_pending = self._schedule.pending
+            if self._schedule.change(time.monotonic()):
+                self._publish()
+            elif not was_pending:
+                self._wake.set()  # the thread's next wake-up is now the token's time, not the period's end
+
+    def _publish(self) -> None:
+        self._outlet.put(self._make())
+        self._schedule.sent(time.monotonic())  # the gap is measured from the publication itself
+
+    def _run(self) -> None:
+        while not self._ctx.stop.is_set():
+            self._wake.clear()
+            with self.lock:
+                now = time.monotonic()
+                if self._schedule.poll(now):
+                    try:
+                        self._publish()
+                    except Exception as e:  # a steady stream matters more than one failed put
+                        self._ctx.counters.error(self._ctx.log, self.name, e)
+                due = self._schedule.due(now)
+            self._wake.wait(max(0.0, due - time.monotonic()))
+
+
+class RuntimeContext:
+    """The runtime's `ServiceContext`: the transport, a stop event, loops that end with the service, its status."""
+
+    def __init__(self, name: str, cfg: Any, bus: Transport, stop: threading.Event, log: logging.Logger):
         self.name = name
         self.cfg = cfg
         self.bus = bus
+        self.keys = bus.keys
         self.stop = stop
         self.log = log
         self.counters: Counters = bus.counters
@@ -57,15 +171,25 @@ class ServiceContext:
         self._seq_lock = threading.Lock()
 
     # --- wiring
-    def publisher(self, stream: Stream) -> Publisher:
-        return self.bus.publisher(stream)
+    def publisher(self, stream: Stream, sender: str = "") -> Outlet:
+        """`sender`: who publishes, for a stream with one key per sender (Command: its source)."""
+        return self.bus.publisher(stream, sender)
 
     def subscribe(self, stream: Stream, handler: Callable[[Any], None]) -> None:
         self.bus.subscribe(stream, handler)
 
     def watch_alive(self, services: Iterable[str], on_change: Callable[[str, bool], None]) -> None:
-        """`on_change(service, alive)` whenever one of `services` appears or goes (see `Bus.watch_alive`)."""
+        """`on_change(service, alive)` whenever one of `services` appears or goes (see `Transport.watch_alive`)."""
         self.bus.watch_alive(services, on_change)
+
+    def steady(self, stream: Stream, sender: str, period_s: float, max_hz: float, burst: int,
+               make_message: Callable[[], Message], lock: AbstractContextManager[Any] | None = None,
+               name: str | None = None) -> SteadyPublisher:
+        """A publisher of `stream` that never falls silent (see `SteadyPublisher`); call `.changed()` when what
+        `make_message` would say changed. `lock` guards what `make_message` reads: pass the one the service
+        holds while it changes that state (reentrant, so `.changed()` may be called with it held)."""
+        return SteadyPublisher(self, self.publisher(stream, sender), Steady(period_s, max_hz, burst), make_message,
+                               lock or threading.RLock(), name or str(Stream(stream).value))
 
     def next_seq(self) -> int:
         with self._seq_lock:
@@ -168,7 +292,38 @@ class ServiceContext:
             details=details,
         )
 
-    def _run_stop_hooks(self) -> None:
+    # --- lifecycle, the same on every transport
+    def run_setup(self, setup: Callable[[ServiceContext], None]) -> None:
+        """The service's own start: its subscriptions, publishers and loops (a `StartupError` passes through)."""
+        setup(self)
+
+    def running(self) -> None:
+        """Setup is done and the liveliness token declared: the status says so, and the watchdog starts."""
+        self.state = ServiceState.RUNNING
+        self.every(WATCHDOG_PERIOD_S, self.check_workers, "watchdog")
+        self.log.info("running on %s", self.keys.prefix)
+
+    def stopping(self) -> None:
+        """The stop event is set: from now on a subscription worker that ends is the transport closing."""
+        self.state = ServiceState.STOPPING
+        self.bus.closing = True
+        self.log.info("stopping")
+
+    def finish(self) -> int:
+        """Run the stop hooks; the exit code: 1 if the service stopped by an error, else 0."""
+        self.run_stop_hooks()
+        if self.fatal:
+            self.log.error("stopped by an error: %s", self.fatal)
+            return 1
+        return 0
+
+    def join(self) -> None:
+        """Once the transport is closed: its workers return at once, the service's loops at the stop event."""
+        self.bus.join(0.5)
+        for t in self._threads:
+            t.join(0.2)
+
+    def run_stop_hooks(self) -> None:
         for fn in reversed(self._on_stop):
             try:
                 fn()
@@ -178,9 +333,10 @@ class ServiceContext:
 
 def run_service(name: str, cfg: Any, bus_cfg: BusConfig, setup: Callable[[ServiceContext], None],
                 node: str | None = None) -> int:
-    """Run one service until SIGTERM/SIGINT or a fatal error; returns the process exit code.
+    """Run one service on the Zenoh bus until SIGTERM/SIGINT or a fatal error; returns the process exit code.
 
-    `node` is the slot in the embedded mesh (default: the service name).
+    `bus_cfg`: how to reach the mesh (usually `cfg.bus`); `node`: the slot in the embedded mesh (default: the
+    service name).
     """
     setup_logging()
     log = logging.getLogger(f"omnirace.{name}")
@@ -197,7 +353,7 @@ def run_service(name: str, cfg: Any, bus_cfg: BusConfig, setup: Callable[[Servic
     try:
         with open_session(bus_cfg, node or name) as session:
             bus = Bus(session, bus_cfg, logger=log)
-            ctx = ServiceContext(name, cfg, bus, stop, log)
+            ctx = RuntimeContext(name, cfg, bus, stop, log)
 
             def on_query(query: zenoh.Query) -> None:
                 try:
@@ -207,30 +363,21 @@ def run_service(name: str, cfg: Any, bus_cfg: BusConfig, setup: Callable[[Servic
 
             queryable = session.declare_queryable(bus.keys.status(name), on_query)
             try:
-                setup(ctx)
+                ctx.run_setup(setup)
             except StartupError as e:
                 log.error("%s", e)
                 sys.stderr.write(f"{name}: {e}\n")
-                ctx._run_stop_hooks()
+                ctx.run_stop_hooks()
                 return 1
             token = session.liveliness().declare_token(bus.keys.alive(name))
-            ctx.state = ServiceState.RUNNING
-            ctx.every(WATCHDOG_PERIOD_S, ctx.check_workers, "watchdog")
-            log.info("running on %s", bus.keys.prefix)
+            ctx.running()
             stop.wait()
-            ctx.state = ServiceState.STOPPING
-            bus.closing = True
-            log.info("stopping")
+            ctx.stopping()
             token.undeclare()
             queryable.undeclare()
-            ctx._run_stop_hooks()
-            if ctx.fatal:
-                log.error("stopped by an error: %s", ctx.fatal)
-                code = 1
+            code = ctx.finish()
         # the session is closed: workers blocked in recv() return at once
-        bus.join(0.5)
-        for t in ctx._threads:
-            t.join(0.2)
+        ctx.join()
     except KeyboardInterrupt:
         pass
     log.info("stopped")

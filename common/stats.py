@@ -69,6 +69,6 @@ class RateMeter:
 
     def summary(self, now: float | None = None) -> dict[str, float]:
         s = self.intervals.summary(now=now)
-        if s["n"]:
+        if s["n"] and s["mean"] > 0:  # events that share a clock reading have no rate of their own
             s["rate_hz"] = round(1000.0 / s["mean"], 2)
         return s

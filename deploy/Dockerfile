@@ -8,6 +8,7 @@ WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY common common
 COPY services services
+COPY tools tools
 RUN pip install .
 ENTRYPOINT ["omnirace"]
 CMD ["--help"]

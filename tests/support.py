@@ -5,7 +5,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from common.process import LocalMesh, ServiceProcess  # noqa: F401  (re-exported for the tests)
+from common.bus import BusConfig
+from common.process import LocalMesh, ServiceProcess, ServiceStartError  # noqa: F401  (re-exported for the tests)
 from common.process import service_env as _service_env
 
 REPO = Path(__file__).resolve().parents[1]
@@ -20,4 +21,4 @@ class Mesh(LocalMesh):
 
 
 def service_env(port_base: int, vehicle: str = "test", **extra: str) -> dict[str, str]:
-    return _service_env(port_base, vehicle, None, **extra)
+    return _service_env(BusConfig.of_this_user(vehicle=vehicle, port_base=port_base), None, **extra)

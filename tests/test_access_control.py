@@ -20,7 +20,6 @@ import zenoh
 
 from common.autopilot import sim_args
 from common.bus import find_free_port_base
-from common.cli import live_services, query_status
 from common.keys import Keys, Stream
 from common.messages import Command, CommandSource, ServiceStatus, decode
 from tests.secure_deployment import (
@@ -32,6 +31,7 @@ from tests.secure_deployment import (
     wait_matched,
 )
 from tests.support import ServiceProcess, service_env
+from tools.status import live_services, query_status
 
 CLIENTS = ZENOH / "acl" / "clients"
 VEHICLE = "acltest"

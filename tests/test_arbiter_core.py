@@ -1,4 +1,4 @@
-"""Scenario tests of the arbiter's pure core with a fake clock (issue 4).
+"""Scenario tests of the arbiter's pure core with a fake clock.
 
 A small stand-in vehicle answers the discrete actions the way flightlink reports them (an Outcome in the next
 telemetry, armed/airborne flags following), so that whole flights can be scripted frame by frame at 30 fps.
@@ -168,7 +168,7 @@ def actions(cmds: list[Command]) -> list[tuple[Action, int]]:
 
 
 # ---------------------------------------------------------------------------------------------------------
-# the grammar rows (ARCHITECTURE §6)
+# the grammar rows (docs/design.md, Grammar)
 
 
 def test_arm_then_disarm_on_the_ground():

@@ -10,7 +10,8 @@ from __future__ import annotations
 import pytest
 
 from common.messages import Action, Command, Hand, Header, LinkState, decode, encode
-from services.arbiter.core import Pacer, SafetyRules
+from common.pacing import Steady
+from services.arbiter.core import SafetyRules
 from services.arbiter.grammar import Phase
 from tests.test_arbiter_core import DT, FPS, PIXELS, G, Rig, actions, pose
 
@@ -98,18 +99,18 @@ def test_a_refused_auto_land_is_retried_once_per_cooldown_with_the_reason():
     assert not r.airborne and r.core.phase is Phase.DISARMED
 
 
-def test_pacer_bounds_the_rate_and_releases_a_held_change():
+def test_the_command_schedule_bounds_the_rate_and_releases_a_held_change():
     t = 100.0
-    p = Pacer(rate_hz=50.0, burst=5)
+    p = Steady(period_s=3600.0, max_hz=50.0, burst=5)  # the shell's schedule; a period out of the way here
     taken = 0
     for _ in range(10_000):  # a flood for one second
         t += 1e-4
-        taken += p.take(t)
+        taken += p.change(t)
     assert taken <= 50 + 5
-    assert not p.take(t)
-    due = p.next_at(t)
+    assert not p.change(t)
+    due = p.due(t)
     assert t < due <= t + 1 / 50 + 1e-9
-    assert p.take(due)
+    assert p.poll(due)
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -1,8 +1,8 @@
-"""The arbiter process on a real Zenoh mesh against a scripted flightlink: its Command rate stays bounded whatever
+"""The arbiter's shell on the in-memory mesh against a scripted flightlink: its Command rate stays bounded whatever
 flightlink answers, and an interruption (a new control epoch) takes it out of CONTROL for good.
 
-This test session plays flightlink (liveliness token, Telemetry, Outcomes) and the perception (Hand and Gesture at
-30 fps); it counts the Commands the arbiter publishes.
+The test plays flightlink (liveliness token, Telemetry, Outcomes) and the perception (Hand and Gesture at 30 fps)
+from the mesh's own bus; it counts the Commands the arbiter publishes.
 """
 
 from __future__ import annotations
@@ -14,8 +14,10 @@ from collections.abc import Callable
 
 import numpy as np
 
-from common.bus import Bus
-from common.keys import Stream
+from common.bus import Transport
+from common.config import from_namespace, parser_for
+from common.keys import Service, Stream
+from common.memory import MemoryMesh
 from common.messages import (
     Action,
     Array,
@@ -30,6 +32,7 @@ from common.messages import (
     Telemetry,
     new_header,
 )
+from services.arbiter.main import ArbiterConfig, setup
 
 G = GestureLabel
 PIXELS = Array.of(np.zeros((21, 2), np.float32))
@@ -39,7 +42,7 @@ EPOCH = 1234
 class Stage:
     """Perception and a stand-in flightlink, from one session; every Command received is kept with its time."""
 
-    def __init__(self, bus: Bus, refuse_land: str = ""):
+    def __init__(self, bus: Transport, refuse_land: str = ""):
         self.bus = bus  # its subscription lives as long as it does
         self.pubs = {s: bus.publisher(s) for s in (Stream.HAND, Stream.GESTURE, Stream.TELEMETRY)}
         self.lock = threading.Lock()
@@ -122,11 +125,16 @@ class Stage:
         self.thread.join(1)
 
 
-def test_a_refused_land_is_not_a_command_storm(mesh):
-    mesh.start("arbiter", "--lost-land-s", "1", "--retry-s", "2")
-    with mesh.session() as session:
-        token = session.liveliness().declare_token(mesh.cfg.keys.alive("flightlink"))
-        stage = Stage(Bus(session, mesh.cfg), refuse_land="land ignored: following console")
+def _arbiter(mesh: MemoryMesh, *argv: str) -> None:
+    cfg = from_namespace(ArbiterConfig, parser_for(ArbiterConfig, "arbiter", "").parse_args(list(argv)), {})
+    mesh.start(Service.ARBITER, cfg, setup)
+
+
+def test_a_refused_land_is_not_a_command_storm():
+    with MemoryMesh() as mesh:
+        _arbiter(mesh, "--lost-land-s", "1", "--retry-s", "2")
+        token = mesh.alive(Service.FLIGHTLINK)
+        stage = Stage(mesh.bus, refuse_land="land ignored: following console")
         try:
             # airborne (the console took off), no hand in view: after 1 s the arbiter wants to land
             first = stage.wait_for(lambda c: c.action is Action.LAND, 15)
@@ -147,11 +155,11 @@ def test_a_refused_land_is_not_a_command_storm(mesh):
     assert "following console" in last.note and last.setpoint.is_zero() and last.session == first.session
 
 
-def test_a_new_control_epoch_leaves_control_for_good(mesh):
-    mesh.start("arbiter")
-    with mesh.session() as session:
-        token = session.liveliness().declare_token(mesh.cfg.keys.alive("flightlink"))
-        stage = Stage(Bus(session, mesh.cfg))
+def test_a_new_control_epoch_leaves_control_for_good():
+    with MemoryMesh() as mesh:
+        _arbiter(mesh)
+        token = mesh.alive(Service.FLIGHTLINK)
+        stage = Stage(mesh.bus)
         try:
             stage.visible = True
             assert stage.wait_for(lambda c: c.state == "FLYING", 10), "the arbiter never followed telemetry"
@@ -185,11 +193,11 @@ def test_a_new_control_epoch_leaves_control_for_good(mesh):
     assert all(b > a for a, b in zip(seqs, seqs[1:], strict=False)), "header.seq rises with every Command"
 
 
-def test_telemetry_that_flaps_cannot_drive_the_command_rate(mesh):
-    mesh.start("arbiter", "--max-rate-hz", "50")
-    with mesh.session() as session:
-        token = session.liveliness().declare_token(mesh.cfg.keys.alive("flightlink"))
-        bus = Bus(session, mesh.cfg)
+def test_telemetry_that_flaps_cannot_drive_the_command_rate():
+    with MemoryMesh() as mesh:
+        _arbiter(mesh, "--max-rate-hz", "50")
+        token = mesh.alive(Service.FLIGHTLINK)
+        bus = mesh.bus
         got: list[tuple[float, Command]] = []
         lock = threading.Lock()
 

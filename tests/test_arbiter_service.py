@@ -1,10 +1,9 @@
-"""The arbiter as a real process on a real Zenoh mesh: steady Command stream, status, liveliness, bad config."""
+"""The arbiter's shell: its steady Command stream, status and liveliness watch, on the in-memory mesh; once as a
+real process on a real Zenoh mesh (the transport's contract); its configuration and a bad grammar at start."""
 
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
 import threading
 import time
 
@@ -14,7 +13,8 @@ import zenoh
 
 from common.bus import Bus
 from common.config import ConfigError, from_namespace, parser_for
-from common.keys import Stream
+from common.keys import Service, Stream
+from common.memory import MemoryMesh
 from common.messages import (
     Array,
     Command,
@@ -23,13 +23,13 @@ from common.messages import (
     Hand,
     LinkState,
     PalmPose,
+    ServiceState,
     ServiceStatus,
     Telemetry,
     decode,
     new_header,
 )
-from services.arbiter.main import ArbiterConfig
-from tests.support import REPO
+from services.arbiter.main import ArbiterConfig, main, setup
 
 G = GestureLabel
 PIXELS = Array.of(np.zeros((21, 2), np.float32))
@@ -41,10 +41,19 @@ def _status(session: zenoh.Session, key: str) -> ServiceStatus:
     return decode(replies[0].ok.payload.to_bytes(), ServiceStatus)
 
 
-def test_commands_at_a_steady_rate_status_and_liveliness_loss(mesh):
-    mesh.start("arbiter")
-    with mesh.session() as session:
-        bus = Bus(session, mesh.cfg)
+def _steady_stream(cmds: list[tuple[float, Command]]) -> None:
+    times = [t for t, _ in cmds[1:41]]
+    gaps = np.diff(times)
+    rate = (len(times) - 1) / (times[-1] - times[0])
+    print(f"command rate {rate:.1f} Hz, largest gap {gaps.max() * 1000:.1f} ms")
+    # flightlink hovers after 300 ms without a Command: a gap that long would be a failure
+    assert rate >= 18.0 and gaps.max() < 0.3, "silence on the command key means failure"
+    assert all(c.state == "DISARMED" and c.setpoint.is_zero() for _, c in cmds)
+
+
+def test_commands_at_a_steady_rate_status_and_liveliness_loss():
+    with MemoryMesh() as mesh:
+        bus = mesh.bus
         cmds: list[tuple[float, Command]] = []
         enough = threading.Event()
         hovered = threading.Event()
@@ -63,25 +72,20 @@ def test_commands_at_a_steady_rate_status_and_liveliness_loss(mesh):
                     hovered.set()
 
         bus.subscribe(Stream.COMMAND, on_cmd)
+        mesh.start(Service.ARBITER, ArbiterConfig(), setup)
         assert enough.wait(10), "no steady command stream"
         with lock:
-            times = [t for t, _ in cmds[1:41]]
-        gaps = np.diff(times)
-        rate = (len(times) - 1) / (times[-1] - times[0])
-        print(f"command rate {rate:.1f} Hz, largest gap {gaps.max() * 1000:.1f} ms")
-        # flightlink hovers after 300 ms without a Command: a gap that long would be a failure
-        assert rate >= 18.0 and gaps.max() < 0.3, "silence on the command key means failure"
-        assert all(c.state == "DISARMED" and c.setpoint.is_zero() for _, c in cmds)
+            _steady_stream(cmds)
 
         # status queryable carries the state
-        st = _status(session, mesh.cfg.keys.status("arbiter"))
+        st = mesh.status(Service.ARBITER)
         assert st.details["mode"] == "DISARMED" and st.details["speed"] == 1
         assert st.details["summary"] == "DISARMED, speed 1"
 
-        # Fly in CONTROL with a flightlink token, handpose token and airborne telemetry from this session,
+        # Fly in CONTROL with a flightlink token, handpose token and airborne telemetry from this test,
         # then drop the handpose token: the arbiter must hover at once.
-        fl = session.liveliness().declare_token(mesh.cfg.keys.alive("flightlink"))
-        hp = session.liveliness().declare_token(mesh.cfg.keys.alive("handpose"))
+        fl = mesh.alive(Service.FLIGHTLINK)
+        hp = mesh.alive(Service.HANDPOSE)
         pubs = {s: bus.publisher(s) for s in (Stream.HAND, Stream.GESTURE, Stream.TELEMETRY)}
         stop = threading.Event()
         script = {"label": G.NONE, "pitch": 0.0, "wobble": False}
@@ -117,7 +121,7 @@ def test_commands_at_a_steady_rate_status_and_liveliness_loss(mesh):
                 state["flying"] = True
             script["pitch"] = 25.0
             assert flew.wait(3), f"never flew forward; last {cmds[-1][1]}"
-            st = _status(session, mesh.cfg.keys.status("arbiter"))
+            st = mesh.status(Service.ARBITER)
             assert st.details["mode"] == "CONTROL" and st.details["last_action"] == "control"
 
             # hands that change the demand at 30 Hz carry the stream: the steady tick adds no repeats of them,
@@ -146,13 +150,50 @@ def test_commands_at_a_steady_rate_status_and_liveliness_loss(mesh):
             fl.undeclare()
 
 
-def test_a_malformed_grammar_stops_the_service_with_a_clear_error(tmp_path, mesh):
+def test_the_arbiter_process_streams_commands_answers_status_and_hears_liveliness_on_zenoh(mesh):
+    """The transport's contract: the same shell on a real session (its queryable, its liveliness subscriber)."""
+    mesh.start("arbiter")
+    with mesh.session() as session:
+        bus = Bus(session, mesh.cfg)
+        cmds: list[tuple[float, Command]] = []
+        enough = threading.Event()
+        lock = threading.Lock()
+
+        def on_cmd(c: Command) -> None:
+            with lock:
+                cmds.append((time.monotonic(), c))
+                if len(cmds) >= 41:
+                    enough.set()
+
+        bus.subscribe(Stream.COMMAND, on_cmd)
+        assert enough.wait(10), "no steady command stream"
+        with lock:
+            _steady_stream(cmds)
+        key = mesh.cfg.keys.status("arbiter")
+        st = _status(session, key)
+        assert st.state is ServiceState.RUNNING and st.details["summary"] == "DISARMED, speed 1"
+
+        def services_seen(want: str) -> dict:
+            deadline = time.monotonic() + 5
+            while (seen := _status(session, key).details["services"]).get("handpose") != want:
+                assert time.monotonic() < deadline, seen
+                time.sleep(0.05)
+            return seen
+
+        hp = session.liveliness().declare_token(mesh.cfg.keys.alive("handpose"))
+        services_seen("alive")
+        hp.undeclare()
+        services_seen("gone")
+
+
+def test_a_malformed_grammar_stops_the_service_with_a_clear_error(tmp_path, capsys):
     bad = tmp_path / "grammar.toml"
     bad.write_text('[[rule]]\nstate = "disarmed"\nsequence = ["okay", "thumbs_upp"]\naction = "arm"\n')
-    p = subprocess.run([sys.executable, "-m", "services.arbiter", "--grammar", str(bad)], cwd=REPO,
-                       env=mesh.env(), capture_output=True, text=True, timeout=30)
-    assert p.returncode == 2
-    assert str(bad) in p.stderr and "rule #1" in p.stderr and "thumbs_upp" in p.stderr
+    with pytest.raises(SystemExit) as exit_:
+        main(["--grammar", str(bad)])  # the config is loaded before any session opens
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2
+    assert str(bad) in err and "rule #1" in err and "thumbs_upp" in err
 
 
 def test_config_flags_and_environment_are_checked(tmp_path):

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import os
 import socket
 import threading
 import time
@@ -18,13 +17,12 @@ from collections.abc import Iterator
 
 import pytest
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil
-
+from common.mavlink import mavutil
 from common.messages import LinkState
 from services.flightlink import safety
 from services.flightlink.mavlink_io import MavlinkAutopilot
 
+mavutil = mavutil()
 mavlink = mavutil.mavlink
 
 

@@ -13,8 +13,8 @@ import time
 from collections.abc import Callable
 
 from common.messages import ServiceStatus
-from services.bench.rig import query_status
 from tests.support import REPO, Mesh
+from tools.bench.rig import query_status
 
 
 def free_tcp_port() -> int:
@@ -24,7 +24,7 @@ def free_tcp_port() -> int:
 
 
 def omnirace(mesh: Mesh, *args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "common.cli", *args], env=mesh.env(), cwd=str(REPO),
+    return subprocess.run([sys.executable, "-m", "tools.cli", *args], env=mesh.env(), cwd=str(REPO),
                           capture_output=True, text=True, timeout=timeout)
 
 

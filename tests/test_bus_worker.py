@@ -1,7 +1,8 @@
 """The bus's subscription worker: hostile payloads and lying clocks are counted and dropped, the worker goes on.
 
-Unit tests drive the worker with a scripted channel (what zenoh's handler channel gives it); the process test
-puts the same payloads on a real Zenoh key to a real service and asks its status.
+Unit tests drive the worker with a scripted channel (what zenoh's handler channel gives it); the service tests
+put the same payloads on a key of the in-memory mesh, through the same receive path, to a service on the
+runtime and ask its status. (tests/test_contract.py does the same to a real process on a real Zenoh key.)
 """
 
 from __future__ import annotations
@@ -17,11 +18,11 @@ import pytest
 import zenoh
 
 from common.bus import Bus, BusConfig, untimely
-from common.cli import query_status
 from common.keys import Stream
-from common.messages import Gesture, Hand, Header, ServiceState, ServiceStatus, decode, encode, new_header
-from common.service import ServiceContext
-from tests.support import Mesh
+from common.memory import MemoryMesh
+from common.messages import Hand, Header, ServiceState, encode, new_header
+from common.service import RuntimeContext, ServiceContext
+from tests import echo_service
 
 DEEP = b"\x81\xa3zzz" + b"\x91" * 1000 + b"\xc0"  # 1 kB: one nested array per level, past msgspec's recursion
 DAY = 86400.0
@@ -149,7 +150,7 @@ def test_an_exception_anywhere_in_the_loop_is_counted_and_the_worker_goes_on():
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
 def test_the_watchdog_degrades_the_service_when_a_worker_stops_anyway():
     bus, ch = _bus(), ScriptedChannel()
-    ctx = ServiceContext("echo", None, bus, threading.Event(), logging.getLogger("test.svc"))
+    ctx = RuntimeContext("echo", None, bus, threading.Event(), logging.getLogger("test.svc"))
     ctx.state = ServiceState.RUNNING
     worker = _worker(bus, ch, lambda h: None)
     ctx.check_workers()
@@ -165,7 +166,7 @@ def test_the_watchdog_degrades_the_service_when_a_worker_stops_anyway():
 
 def test_a_closing_bus_is_not_degraded_by_its_workers_ending():
     bus, ch = _bus(), ScriptedChannel()
-    ctx = ServiceContext("echo", None, bus, threading.Event(), logging.getLogger("test.svc"))
+    ctx = RuntimeContext("echo", None, bus, threading.Event(), logging.getLogger("test.svc"))
     ctx.state = ServiceState.RUNNING
     worker = _worker(bus, ch, lambda h: None)
     bus.closing = True
@@ -175,17 +176,7 @@ def test_a_closing_bus_is_not_degraded_by_its_workers_ending():
     assert ctx.state is ServiceState.RUNNING
 
 
-def _status(s: zenoh.Session, mesh: Mesh) -> ServiceStatus:
-    deadline = time.monotonic() + 10
-    while True:
-        st = query_status(s, mesh.cfg.keys, "echo")
-        if isinstance(st, ServiceStatus):
-            return st
-        assert time.monotonic() < deadline, st
-
-
-def test_a_real_service_keeps_hearing_its_key_after_hostile_and_lying_payloads(mesh):
-    proc = mesh.start("echo", module="tests.echo_service")
+def test_a_service_keeps_hearing_its_key_after_hostile_and_lying_payloads():
     now = time.time()
     hostile = [
         DEEP,
@@ -193,36 +184,24 @@ def test_a_real_service_keeps_hearing_its_key_after_hostile_and_lying_payloads(m
         encode(_hand(1, capture_time=now + DAY, stamps={"test": now + DAY})),
         encode(Hand(detected=False)),  # capture time 0
     ]
-    answers: list[int] = []
-    answered = threading.Event()
-
-    def on_gesture(sample: zenoh.Sample) -> None:
-        answers.append(decode(sample.payload.to_bytes(), Gesture).header.seq)
-        answered.set()
-
-    with mesh.session() as s:
-        s.declare_subscriber(mesh.cfg.keys.stream(Stream.GESTURE), on_gesture)
-        pub = s.declare_publisher(mesh.cfg.keys.stream(Stream.HAND), congestion_control=zenoh.CongestionControl.BLOCK)
-        before = _status(s, mesh)
+    with MemoryMesh() as mesh:
+        gestures = mesh.spy(Stream.GESTURE)
+        ctx = mesh.start("echo", echo_service.EchoConfig(), echo_service.setup)
+        before = mesh.status("echo")
         for i, data in enumerate(hostile):
-            pub.put(data)
-            deadline = time.monotonic() + 10  # one at a time: the key is latest-only
-            while _status(s, mesh).received < before.received + i + 1:
-                assert time.monotonic() < deadline, f"payload {i} never taken"
+            mesh.put(Stream.HAND, data)
+            _until(lambda i=i: mesh.status("echo").received >= before.received + i + 1)  # one at a time: latest-only
         seq = 4242
-        deadline = time.monotonic() + 20
-        while not answered.wait(0.2):  # a latest-only key: resend like a camera would
-            assert time.monotonic() < deadline, f"no answer to a valid hand after the hostile ones:\n{proc.output[-3000:]}"
-            pub.put(encode(_hand(seq)))
-        after = _status(s, mesh)
+        mesh.put(Stream.HAND, encode(_hand(seq)))
+        assert gestures.wait(lambda g: g.header.seq == seq, 10) is not None, "no answer to a valid hand"
+        after = mesh.status("echo")
+        answers = [g.header.seq for g in gestures.messages]
+        assert not ctx.stop.is_set()
     assert seq in answers and 1 not in answers, answers
     assert after.state is ServiceState.RUNNING
     assert after.rejected - before.rejected == len(hostile), after
     assert after.errors == before.errors
-    assert proc.proc.poll() is None
 
-
-# --- a service whose worker a hand can end: run as `python -m tests.test_bus_worker` by the test below
 
 WORKER_ENDING_SEQ = 666
 
@@ -234,30 +213,15 @@ def _crashing_setup(ctx: ServiceContext) -> None:
     ctx.subscribe(Stream.HAND, on_hand)
 
 
-def _serve() -> int:
-    from common.config import load
-    from common.service import run_service
-    from tests.echo_service import EchoConfig
-
-    cfg = load(EchoConfig, [], "crashing", "test service")
-    return run_service("echo", cfg, cfg.bus, _crashing_setup, node="gesture")
-
-
-def test_the_runtime_reports_degraded_when_a_worker_ends(mesh):
-    proc = mesh.start("echo", module="tests.test_bus_worker")
-    with mesh.session() as s:
-        pub = s.declare_publisher(mesh.cfg.keys.stream(Stream.HAND))
-        assert _status(s, mesh).state is ServiceState.RUNNING
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+def test_the_runtime_reports_degraded_when_a_worker_ends():
+    with MemoryMesh() as mesh:
+        ctx = mesh.start("echo", echo_service.EchoConfig(), _crashing_setup)
+        assert mesh.status("echo").state is ServiceState.RUNNING
+        mesh.put(Stream.HAND, encode(_hand(WORKER_ENDING_SEQ)))
         deadline = time.monotonic() + 20
-        while (st := _status(s, mesh)).state is not ServiceState.DEGRADED:
-            assert time.monotonic() < deadline, f"never degraded: {st}\n{proc.output[-3000:]}"
-            pub.put(encode(_hand(WORKER_ENDING_SEQ)))
-            time.sleep(0.1)  # a latest-only key: resend until the worker has taken one
+        while (st := mesh.status("echo")).state is not ServiceState.DEGRADED:
+            assert time.monotonic() < deadline, f"never degraded: {st}"
+            time.sleep(0.05)  # the watchdog's period: polled, as `omnirace status` would
+        assert not ctx.stop.is_set()
     assert "sub-hand" in st.last_error and st.details["dead_workers"] == ["sub-hand"], st
-    assert proc.proc.poll() is None
-
-
-if __name__ == "__main__":
-    import sys
-
-    sys.exit(_serve())

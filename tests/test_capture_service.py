@@ -72,7 +72,8 @@ def test_image_folder_plays_every_image_in_order_then_stops(mesh: Mesh, shared: 
     col = Collector()
     with mesh.session() as s:
         s.declare_subscriber(mesh.cfg.keys.stream(Stream.FRAME), col)
-        proc = mesh.start("capture", "--source", f"images:{folder}", "--fps", "20")
+        # a slow rate: frames are latest-only (congestion DROP), so a loaded machine may drop a 20 fps burst
+        proc = mesh.start("capture", "--source", f"images:{folder}", "--fps", "4")
         assert proc.proc.wait(30) == 0, proc.output
         assert col.wait(len(files), 5.0), f"{len(col.frames)} of {len(files)} frames"
     assert len(col.frames) == len(files)

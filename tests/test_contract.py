@@ -17,17 +17,17 @@ import pytest
 import zenoh
 
 from common.bus import BusConfig, encoding_for, schema_of, zenoh_config
-from common.cli import query_status
 from common.keys import STREAMS, Stream
 from common.messages import Gesture, Hand, ServiceState, ServiceStatus, decode, encode, new_header
 from tests.samples import samples
 from tests.support import REPO, Mesh
+from tools.status import query_status
 
 ECHO = "tests.echo_service"
 
 
 def omnirace(mesh: Mesh, *args: str, timeout: float = 30) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "common.cli", *args], env=mesh.env(), cwd=REPO,
+    return subprocess.run([sys.executable, "-m", "tools.cli", *args], env=mesh.env(), cwd=REPO,
                           capture_output=True, text=True, timeout=timeout)
 
 
@@ -170,7 +170,7 @@ def test_1000_bad_payloads_are_counted_and_the_next_valid_one_is_processed(mesh)
 
 def test_spy_prints_json_lines_and_a_marker_for_undecodable_payloads(mesh):
     mesh.start("echo", module=ECHO)
-    spy = subprocess.Popen([sys.executable, "-m", "common.cli", "spy", "gesture", "--count", "2", "--timeout", "20"],
+    spy = subprocess.Popen([sys.executable, "-m", "tools.cli", "spy", "gesture", "--count", "2", "--timeout", "20"],
                            env=mesh.env(), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     with mesh.session() as s:
         gesture_key = mesh.cfg.keys.stream(Stream.GESTURE)
@@ -203,7 +203,7 @@ def test_zenoh_cli_prints_readable_json_with_our_decoder(mesh, tmp_path):
     if not os.path.exists(zenoh_cli):
         pytest.skip("zenoh-cli is not installed (it is a test dependency: pip install -e '.[test]')")
     mesh.start("echo", module=ECHO)
-    made = subprocess.run([sys.executable, "-m", "common.cli", "zenoh-config", "--out", str(tmp_path / "zenoh.json5")],
+    made = subprocess.run([sys.executable, "-m", "tools.cli", "zenoh-config", "--out", str(tmp_path / "zenoh.json5")],
                           env=mesh.env(), cwd=REPO, capture_output=True, text=True, timeout=30)
     assert made.returncode == 0, made.stderr
     config = made.stdout.strip()

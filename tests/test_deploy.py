@@ -16,10 +16,10 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from common.cli import COMMANDS
 from common.config import env_name, leaf_fields
 from tests.secure_deployment import SHIPPED_CREDENTIALS, make_credentials
 from tests.support import REPO
+from tools.cli import COMMANDS
 
 COMPOSE = REPO / "docker-compose.yml"
 PROFILES = ("sim,camera", "sitl,camera", "sim,realsense")
@@ -147,7 +147,7 @@ def test_services_run_as_clients_of_a_router(tmp_path):
              "OMNIRACE_SECRET_FILE": str(creds / "passwords" / "observer")}
     env = service_env(find_free_port_base(), "routed", **login)
     router = ServiceProcess("router", ["router", "--config", str(tmp_path / "router.json5"), "--listen", endpoint],
-                            env, module="common.cli")
+                            env, module="tools.cli")
     echo = ServiceProcess("echo", [], env, module="tests.echo_service")
     try:
         alive = threading.Event()
@@ -158,7 +158,7 @@ def test_services_run_as_clients_of_a_router(tmp_path):
                 "omnirace/routed/alive/echo", lambda s: alive.set() if s.kind == zenoh.SampleKind.PUT else None,
                 history=True)
             assert alive.wait(30), echo.output + router.output
-        out = subprocess.run([sys.executable, "-m", "common.cli", "status", "--json"], env=env, cwd=REPO,
+        out = subprocess.run([sys.executable, "-m", "tools.cli", "status", "--json"], env=env, cwd=REPO,
                              capture_output=True, text=True, timeout=60)
         rows = [json.loads(line) for line in out.stdout.splitlines()]
         assert [r["service"] for r in rows] == ["echo"] and rows[0]["vehicle"] == "routed", out.stderr

@@ -22,7 +22,7 @@ import pytest
 
 from common.autopilot import RECOMMENDED_FAILSAFE
 from common.messages import Action
-from services.bench.flying import (
+from tools.bench.flying import (
     G,
     arm_and_take_off,
     enter_control,
@@ -30,7 +30,7 @@ from services.bench.flying import (
     horizontal_speed,
     missing_models,
 )
-from services.bench.rig import Rig
+from tools.bench.rig import Rig
 
 HOVER_WITHIN_S = 0.25
 STALE_LAND_S = 6.0  # arbiter --stale-land-s: long enough for a restarted handpose to load MediaPipe first

@@ -1,4 +1,4 @@
-"""Links that fail mid-flight (issue 8, faults): flightlink restarted, and a Zenoh router restarted under
+"""Links that fail mid-flight: flightlink restarted, and a Zenoh router restarted under
 services in client mode. Real processes; what is asserted is what reached the vehicle and the bus."""
 
 from __future__ import annotations
@@ -15,7 +15,8 @@ from common.bus import Bus, BusConfig, open_session
 from common.keys import Stream
 from common.messages import Gesture, LinkState
 from common.process import ServiceProcess
-from services.bench.flying import (
+from services.pilot.core import REST
+from tools.bench.flying import (
     G,
     Operator,
     Watch,
@@ -26,8 +27,7 @@ from services.bench.flying import (
     missing_models,
     practised_synth,
 )
-from services.bench.rig import Rig
-from services.pilot.core import REST
+from tools.bench.rig import Rig
 
 RECONNECT_WITHIN_S = 2.0
 
@@ -142,7 +142,7 @@ def test_router_restarted_under_client_mode_services_they_reconnect_within_2_s(m
     endpoint = f"tcp/127.0.0.1:{port}"
     env = mesh.env(OMNIRACE_CONNECT=endpoint)
     router_args = ["router", "--listen", endpoint]
-    router = ServiceProcess("router", router_args, env, module="common.cli")
+    router = ServiceProcess("router", router_args, env, module="tools.cli")
     procs = [router]
     try:
         router.wait_line("listening", 20)
@@ -168,7 +168,7 @@ def test_router_restarted_under_client_mode_services_they_reconnect_within_2_s(m
                 with flow.cond:
                     during = [t for t, _ in flow.commands if t > t_dead + 0.1]
                 assert not during, "commands kept flowing without the router: the services are not its clients"
-                router = ServiceProcess("router", router_args, env, module="common.cli")
+                router = ServiceProcess("router", router_args, env, module="tools.cli")
                 procs.append(router)
                 t_up = router.wait_line("listening", 20)
 

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from common.messages import Command, CommandSource, Header, Setpoint
-from services.bench.e2e import SERVICES, Trace, match_writes, stage_figures
-from services.bench.flying import SetpointWrite, missing_models
+from tools.bench.e2e import SERVICES, Trace, match_writes, stage_figures
+from tools.bench.flying import SetpointWrite, missing_models
 
 
 def _cmd(t_capture: float, t_arbiter: float, forward: float, state: str = "CONTROL") -> Command:
@@ -60,7 +60,7 @@ def test_soak_smoke_every_service_survives_and_frames_reach_the_wire():
     why = missing_models(handpose=True)
     if why:
         pytest.skip(why)
-    from services.bench.soak import run
+    from tools.bench.soak import run
 
     fig = run(minutes=10 / 60, fps=30.0, sample_every=2.0)
     assert all(fig["alive_at_end"].values()), f"a service died: {fig['alive_at_end']}"
@@ -84,9 +84,9 @@ def test_the_baseline_flies_the_pipelines_sim_once_the_services_have_gone(tmp_pa
         pytest.skip(why)
     import time
 
-    from services.bench.e2e import ARBITER_ARGS, HANDOVER_FAILSAFE, baseline, extract_frames
-    from services.bench.flying import arm_and_take_off
-    from services.bench.rig import Rig
+    from tools.bench.e2e import ARBITER_ARGS, HANDOVER_FAILSAFE, baseline, extract_frames
+    from tools.bench.flying import arm_and_take_off
+    from tools.bench.rig import Rig
 
     frames = tmp_path / "frames"
     frames.mkdir()
@@ -116,7 +116,7 @@ def test_the_baseline_flies_the_pipelines_sim_once_the_services_have_gone(tmp_pa
 
 
 def test_with_rounds_the_ratio_is_the_median_of_the_rounds_and_one_burst_does_not_decide():
-    from services.bench.e2e import (
+    from tools.bench.e2e import (
         Baseline,
         PipelineResult,
         merge_baselines,
@@ -153,7 +153,7 @@ def test_the_tap_times_set_points_by_their_arrival_not_by_when_its_thread_reads_
     import socket
     import time
 
-    from services.bench.flying import recv_stamped, stamp_arrivals
+    from tools.bench.flying import recv_stamped, stamp_arrivals
 
     def late_read(stamped: bool) -> tuple[float, float, float]:
         with socket.create_server(("127.0.0.1", 0)) as server:
@@ -179,7 +179,7 @@ def test_the_tap_times_set_points_by_their_arrival_not_by_when_its_thread_reads_
 
 def test_the_sims_port_is_never_one_of_the_meshs_ports(monkeypatch):
     """The mesh's ports are checked free before its services bind them; the sim's pick must skip them."""
-    import services.bench.flying as flying
+    import tools.bench.flying as flying
 
     picks = iter([61273, 61272, 61290])
     monkeypatch.setattr(flying, "find_free_port_base", lambda span=1: next(picks))

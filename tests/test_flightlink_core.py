@@ -7,20 +7,28 @@ import dataclasses
 import enum
 import math
 
+from common.mavlink import CopterMode, MavResult
 from common.messages import Action, Command, CommandSource, Header, LinkState, Setpoint
-from services.flightlink import core
-from services.flightlink.core import Ack, Cmd, Gate, Limits, Silence, VehicleState
-from services.sim.core import Copter, CopterParams, Result, stick_fraction
+from common.stats import RateMeter
+from services.flightlink import procedures, setpoints
+from services.flightlink.gate import Gate, Silence
+from services.flightlink.procedures import Cmd
+from services.flightlink.setpoints import Limits
+from services.flightlink.vehicle import VehicleState
+from services.sim.core import Copter, CopterParams, stick_fraction
 
 ARB, CON = CommandSource.ARBITER, CommandSource.CONSOLE
 WALL0 = 1_800_000_000.0  # the fake wall clock: WALL0 + the fake monotonic clock
 EPOCH = 1000  # the first epoch of a gate built by `gate()`
+# the gate's timings in these tests (flightlink's configuration gives the real ones)
+GATE = {"hover_after_s": 0.3, "land_after_s": 5.0, "console_hold_s": 3.0, "limits": Limits(), "max_age_s": 0.25,
+        "future_skew_s": 0.25}
 
 
 def gate(**kw) -> Gate:
     """A Gate whose epochs are 1000, 1001, ... (predictable, unlike the real random ones)."""
     epochs = iter(range(EPOCH, EPOCH + 1000))
-    return Gate(epoch=lambda: next(epochs), **kw)
+    return Gate(epoch=lambda: next(epochs), **{**GATE, **kw})
 
 
 class Sender:
@@ -90,7 +98,7 @@ def test_silence_hovers_then_lands_once_when_airborne() -> None:
 
 def test_limits_clamp_keeping_the_direction() -> None:
     lim = Limits(horizontal=2.0, vertical=0.5, yaw_rate=0.3)
-    sp = core.clamp_setpoint(Setpoint(forward=3.0, right=4.0, down=-2.0, yaw_rate=-1.0), lim)
+    sp = setpoints.clamp_setpoint(Setpoint(forward=3.0, right=4.0, down=-2.0, yaw_rate=-1.0), lim)
     assert math.isclose(math.hypot(sp.forward, sp.right), 2.0) and math.isclose(sp.forward / sp.right, 0.75)
     assert sp.down == -0.5 and sp.yaw_rate == -0.3
     g = gate(limits=lim)
@@ -100,27 +108,27 @@ def test_limits_clamp_keeping_the_direction() -> None:
 
 def test_rc_mapping_is_what_the_copter_reads_back() -> None:
     """setpoint -> PWM must invert ArduCopter's stick -> speed (same deadzones and full-stick figures)."""
-    m = core.RcMap()
+    m = setpoints.RcMap()
     sp = Setpoint(forward=1.5, right=-0.8, down=-0.6, yaw_rate=0.7)
-    roll, pitch, thr, yaw = core.setpoint_to_rc(sp, m)
+    roll, pitch, thr, yaw = setpoints.setpoint_to_rc(sp, m)
     p = CopterParams()
     assert pitch < 1500 and roll < 1500 and thr > 1500 and yaw > 1500
     assert math.isclose(-stick_fraction(pitch, p.stick_dz_us) * m.full_stick_speed, 1.5, abs_tol=0.03)
     assert math.isclose(stick_fraction(roll, p.stick_dz_us) * m.full_stick_speed, -0.8, abs_tol=0.03)
     assert math.isclose(stick_fraction(thr, p.thr_dz_us) * p.pilot_speed_up, 0.6, abs_tol=0.01)
     assert math.isclose(stick_fraction(yaw, p.yaw_dz_us) * p.pilot_yaw_rate_max, 0.7, abs_tol=0.01)
-    assert core.setpoint_to_rc(Setpoint()) == (1500, 1500, 1500, 1500)
+    assert setpoints.setpoint_to_rc(Setpoint()) == (1500, 1500, 1500, 1500)
 
 
 def test_attitude_demand_quaternion_round_trip() -> None:
     from services.sim.link import quaternion_to_euler
 
-    a = core.setpoint_to_attitude(Setpoint(forward=1.0, right=-0.5, down=0.5, yaw_rate=0.4), 1.0, Limits(),
+    a = setpoints.setpoint_to_attitude(Setpoint(forward=1.0, right=-0.5, down=0.5, yaw_rate=0.4), 1.0, Limits(),
                                   [0.0, 0.0, 0.0])
     r, p, y = quaternion_to_euler(a.quaternion())
     assert math.isclose(r, a.roll, abs_tol=1e-9) and math.isclose(p, a.pitch, abs_tol=1e-9)
     assert math.isclose(y, a.yaw, abs_tol=1e-9) and a.pitch < 0 and a.roll < 0 and a.thrust < 0.5
-    big = core.setpoint_to_attitude(Setpoint(forward=50.0), 0.0, Limits(angle=math.radians(15)), [0.0, 0.0, 0.0])
+    big = setpoints.setpoint_to_attitude(Setpoint(forward=50.0), 0.0, Limits(angle=math.radians(15)), [0.0, 0.0, 0.0])
     assert math.isclose(big.pitch, -math.radians(15))
 
 
@@ -131,13 +139,14 @@ def test_attitude_demand_quaternion_round_trip() -> None:
 class CoreAutopilot:
     """An `Autopilot` whose vehicle is the sim core, stepped on a fake clock while the procedure waits."""
 
-    MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "POSHOLD": 16}
+    MODES = {m.value: m.number for m in (CopterMode.STABILIZE, CopterMode.ALT_HOLD, CopterMode.GUIDED, CopterMode.LOITER,
+                                         CopterMode.RTL, CopterMode.LAND, CopterMode.POSHOLD)}
 
     def __init__(self, copter: Copter, drop_acks: int = 0):
         self.c = copter
         self.t = copter.now
         self.drop_acks = drop_acks
-        self.acks: dict[Cmd, tuple[float, Ack]] = {}
+        self.acks: dict[Cmd, tuple[float, MavResult]] = {}
         self.sent: list[Cmd] = []
         self.texts: list[tuple[float, str]] = []
 
@@ -161,13 +170,13 @@ class CoreAutopilot:
         if self.drop_acks > 0:
             self.drop_acks -= 1
         else:
-            self.acks[cmd_] = (self.t, Ack(r.value))
+            self.acks[cmd_] = (self.t, MavResult(r))
         return self.t
 
     def mode_number(self, name: str) -> int | None:
         return self.MODES.get(name)
 
-    def wait_ack(self, cmd_: Cmd, sent_at: float, timeout: float) -> Ack | None:
+    def wait_ack(self, cmd_: Cmd, sent_at: float, timeout: float) -> MavResult | None:
         self._advance(0.01)
         got = self.acks.get(cmd_)
         if got and got[0] >= sent_at:
@@ -194,49 +203,49 @@ class CoreAutopilot:
 def test_arm_refused_with_the_autopilots_reason_then_takeoff() -> None:
     copter = Copter(position_estimate_after_s=2.0)
     ap = CoreAutopilot(copter)
-    cfg = core.ActionConfig()
-    ok, msg = core.arm(ap, cfg)
+    cfg = procedures.ActionConfig()
+    ok, msg = procedures.arm(ap, cfg)
     assert not ok and msg == "arm refused: Need Position Estimate"
     assert copter.mode.value == "GUIDED"  # it switched to GUIDED first
-    ok, msg = core.takeoff(ap, cfg, 1.0, Limits())
+    ok, msg = procedures.takeoff(ap, cfg, 1.0, Limits())
     assert not ok and "not armed" in msg and Cmd.TAKEOFF not in ap.sent  # never arms by itself
     ap._advance(2.0)
-    assert core.arm(ap, cfg) == (True, "armed in GUIDED")
-    ok, msg = core.takeoff(ap, cfg, 1.0, Limits())
+    assert procedures.arm(ap, cfg) == (True, "armed in GUIDED")
+    ok, msg = procedures.takeoff(ap, cfg, 1.0, Limits())
     assert ok and copter.altitude >= 0.9, msg
-    ok, msg = core.disarm(ap, cfg)
+    ok, msg = procedures.disarm(ap, cfg)
     assert not ok and "flying" in msg and copter.armed
-    assert core.takeoff(ap, cfg, 1.0, Limits())[1] == "takeoff refused: already flying"
-    assert core.land(ap, cfg) == (True, "landing")
+    assert procedures.takeoff(ap, cfg, 1.0, Limits())[1] == "takeoff refused: already flying"
+    assert procedures.land(ap, cfg) == (True, "landing")
     assert ap.wait_until(lambda s: not s.armed, 10.0)
 
 
 def test_lost_acks_are_retried_where_harmless_and_reported() -> None:
     ap = CoreAutopilot(Copter(), drop_acks=1)
-    ok, msg = core.set_mode(ap, core.ActionConfig(), "LOITER")
+    ok, msg = procedures.set_mode(ap, procedures.ActionConfig(), "LOITER")
     assert ok and ap.sent.count(Cmd.SET_MODE) == 2
     ap = CoreAutopilot(Copter(), drop_acks=99)
-    ok, msg = core.set_mode(ap, core.ActionConfig(retries=2), "ALT_HOLD")
+    ok, msg = procedures.set_mode(ap, procedures.ActionConfig(retries=2), "ALT_HOLD")
     assert not ok and "no COMMAND_ACK" in msg and ap.sent.count(Cmd.SET_MODE) == 3
-    ok, msg = core.set_mode(CoreAutopilot(Copter()), core.ActionConfig(), "WARP")
+    ok, msg = procedures.set_mode(CoreAutopilot(Copter()), procedures.ActionConfig(), "WARP")
     assert not ok and "no such ArduCopter mode" in msg
 
 
 def test_unknown_mode_number_is_refused_with_the_autopilots_text() -> None:
     ap = CoreAutopilot(Copter())
     ap.MODES = {**CoreAutopilot.MODES, "POSITION": 8}  # a name pymavlink knows but ArduCopter 4.7 does not fly
-    ok, msg = core.set_mode(ap, core.ActionConfig(), "POSITION")
+    ok, msg = procedures.set_mode(ap, procedures.ActionConfig(), "POSITION")
     assert not ok and msg == "mode POSITION refused: No such mode 8"
 
 
 def test_stats_summary_and_rate() -> None:
-    r = core.RateMeter()
+    r = RateMeter()
     for i in range(101):
         r.tick(i * 0.05)
     s = r.summary(now=5.0)
     assert s["n"] == 100 and math.isclose(s["rate_hz"], 20.0) and s["std"] < 1e-6
     assert r.summary(now=14.02)["n"] == 20  # only the last 10 s count
-    assert Result.ACCEPTED.value == Ack.ACCEPTED.value  # the two vocabularies agree on MAV_RESULT names
+    assert isinstance(Copter().disarm(), MavResult)  # the simulated copter answers in flightlink's vocabulary
 
 
 def test_link_strings_as_pymavlink_takes_them() -> None:
@@ -261,7 +270,7 @@ def test_a_gone_source_hovers_at_once_but_lands_on_the_usual_timer() -> None:
 
 
 def test_link_is_connecting_until_the_vehicle_state_is_known_after_a_connection():
-    from services.flightlink.core import STATE_GRACE_S, VehicleState, link_state
+    from services.flightlink.vehicle import STATE_GRACE_S, VehicleState, link_state
 
     s = VehicleState(last_heartbeat=100.0, connected_at=100.0, armed=True)
     assert link_state(s, 100.1, timeout_s=3.0) is LinkState.CONNECTING  # armed, but landed state not yet heard

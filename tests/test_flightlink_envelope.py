@@ -14,11 +14,13 @@ from dataclasses import dataclass, field
 
 import pytest
 
+from common.mavlink import CopterMode, MavResult
 from common.messages import LinkState, Setpoint
-from services.flightlink import core, envelope
-from services.flightlink.core import ControlOutput, Limits, VehicleState
+from services.flightlink import envelope, setpoints
 from services.flightlink.envelope import Envelope
-from services.sim.core import Copter, Landed, Mode, Result
+from services.flightlink.setpoints import ControlOutput, Limits
+from services.flightlink.vehicle import VehicleState
+from services.sim.core import Copter, Landed
 
 DT = 0.01  # the simulated copter's step
 TICKS_PER_WRITE = 5  # a set-point every 50 ms
@@ -68,9 +70,9 @@ class Loop:
         if self.output is ControlOutput.VELOCITY:
             assert c.set_velocity(sp.forward, sp.right, sp.down, sp.yaw_rate, body=True)
         elif self.output is ControlOutput.RC:
-            c.override_rc([*core.setpoint_to_rc(sp), None, None, None, None])
+            c.override_rc([*setpoints.setpoint_to_rc(sp), None, None, None, None])
         else:
-            att = core.setpoint_to_attitude(sp, s.attitude[2], self.lim, s.velocity_ned)
+            att = setpoints.setpoint_to_attitude(sp, s.attitude[2], self.lim, s.velocity_ned)
             assert c.set_attitude(att.roll, att.pitch, att.yaw, att.thrust)
 
     def run(self, seconds: float, demand: Setpoint | None) -> list[Sample]:
@@ -90,11 +92,11 @@ class Loop:
         """Arm at `at` (north, east) facing `yaw`, climb to `height`; where it armed, from the copter."""
         c = self.copter
         c.pos[0], c.pos[1], c.yaw = at[0], at[1], yaw
-        assert c.set_mode(Mode.GUIDED.value, 4) is Result.ACCEPTED
-        assert c.arm() is Result.ACCEPTED
+        assert c.set_mode(CopterMode.GUIDED.value, 4) is MavResult.ACCEPTED
+        assert c.arm() is MavResult.ACCEPTED
         home = (c.pos[0], c.pos[1])
         self.run(0.1, None)
-        assert c.takeoff(height) is Result.ACCEPTED
+        assert c.takeoff(height) is MavResult.ACCEPTED
         for _ in range(100):
             self.run(0.5, None)
             if c.landed_state is Landed.IN_AIR and abs(c.altitude - height) < 0.05:
@@ -102,7 +104,7 @@ class Loop:
         assert c.landed_state is Landed.IN_AIR and abs(c.altitude - height) < 0.05
         if self.output is ControlOutput.RC:  # as flightlink does: centred sticks first, then LOITER
             c.override_rc([1500, 1500, 1500, 1500, None, None, None, None])
-            assert c.set_mode(Mode.LOITER.value, 5) is Result.ACCEPTED
+            assert c.set_mode(CopterMode.LOITER.value, 5) is MavResult.ACCEPTED
         self.run(0.5, Setpoint())
         return home
 

@@ -13,11 +13,13 @@ from contextlib import contextmanager
 
 from common.autopilot import RECOMMENDED_FAILSAFE, sim_args
 from common.bus import Bus
+from common.mavlink import CopterMode, mavutil
 from common.messages import Action, CommandSource, LinkState, Setpoint, Telemetry
-from services.bench.flying import MavlinkTap
 from tests.support import Mesh
 from tests.test_flightlink_process import Pilot, _status, altitude, connected, dump, free_tcp_port
+from tools.bench.flying import MavlinkTap
 
+mavutil = mavutil()
 ARB = CommandSource.ARBITER
 
 
@@ -227,8 +229,6 @@ def test_another_ground_stations_loiter_is_not_fought(mesh: Mesh) -> None:
     """A ground station on the autopilot's other link (SITL's tcp:5762, as QGroundControl would be) switches the
     flying vehicle to LOITER: flightlink does not switch it back, does not land it when its own commands stop, and
     says why."""
-    from pymavlink import mavutil
-
     mav = mavutil.mavlink
     port, other_port = free_tcp_port(), free_tcp_port()
     mesh.start("sim", "--mavlink", f"tcp:127.0.0.1:{port}", "--position-estimate-s", "0", *sim_args(),
@@ -244,7 +244,7 @@ def test_another_ground_stations_loiter_is_not_fought(mesh: Mesh) -> None:
             stop = pilot.keep_streaming(Setpoint(forward=0.3))
             try:
                 assert gcs.wait_heartbeat(timeout=5) is not None, "nothing from the autopilot's other link"
-                loiter = next(n for n, name in mavutil.mode_mapping_acm.items() if name == "LOITER")
+                loiter = CopterMode.LOITER.number
                 gcs.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, loiter, 0, 0, 0, 0, 0)
                 poll("the sim in LOITER", lambda: sim_state(s, mesh)["mode"] == "LOITER", 3)
                 t = pilot.until("the interruption reported", lambda t: "LOITER" in t.interruption, 2)

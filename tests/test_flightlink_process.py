@@ -6,7 +6,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import os
 import random
 import socket
 import subprocess
@@ -20,6 +19,7 @@ import pytest
 
 from common import autopilot
 from common.bus import Bus
+from common.mavlink import CopterMode, mavutil
 from common.messages import (
     Action,
     Command,
@@ -34,7 +34,7 @@ from common.messages import (
 from services.flightlink.console import Console
 from tests.support import REPO, Mesh
 
-os.environ.setdefault("MAVLINK20", "1")
+mavutil = mavutil()
 
 
 def free_tcp_port() -> int:
@@ -289,8 +289,6 @@ def _status(session, mesh: Mesh, service: str) -> ServiceStatus:
 
 
 def test_signing_rejects_unsigned_injected_commands(mesh: Mesh) -> None:
-    from pymavlink import mavutil
-
     mav = mavutil.mavlink
     port = free_udp_port()
     key = "correct horse battery staple"
@@ -351,8 +349,6 @@ def test_telemetry_rate_and_following(mesh: Mesh) -> None:
 
 
 def test_ground_station_forward_sends_telemetry_and_drops_what_comes_back(mesh: Mesh) -> None:
-    from pymavlink import mavutil
-
     mav = mavutil.mavlink
     gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     gcs.bind(("127.0.0.1", 0))
@@ -472,11 +468,9 @@ def test_arbiter_liveliness_loss_hovers_before_the_silence_timeout(mesh: Mesh) -
 
 
 def test_packets_from_another_system_do_not_become_the_vehicle(mesh: Mesh) -> None:
-    from pymavlink import mavutil
-
     mav = mavutil.mavlink
     port = free_udp_port()
-    land = next(n for n, name in mavutil.mode_mapping_acm.items() if name == "LAND")
+    land = CopterMode.LAND.number
     start_pair(mesh, mavlink=f"udpout:127.0.0.1:{port}", link=f"udpin:127.0.0.1:{port}")
     try:
         with mesh.session() as s:

@@ -6,13 +6,18 @@ from __future__ import annotations
 
 import threading
 
+from common.mavlink import CopterMode
 from common.messages import Action, Header, LinkState
-from services.flightlink import core
-from services.flightlink.core import Authority, BurstLog, Gate, RateCap, Refusal, Silence, VehicleState
+from services.flightlink import procedures
+from services.flightlink.controller import RateCap
+from services.flightlink.gate import BurstLog, Gate, Refusal, Silence, needs_consent
+from services.flightlink.procedures import Requesting
+from services.flightlink.setpoints import Limits
+from services.flightlink.vehicle import Authority, VehicleState
 from services.sim.core import Copter
-from tests.test_flightlink_core import ARB, CON, EPOCH, WALL0, CoreAutopilot, Sender, feed, gate, send
+from tests.test_flightlink_core import ARB, CON, EPOCH, GATE, WALL0, CoreAutopilot, Sender, feed, gate, send
 
-GUIDED_N, LOITER_N, LAND_N = 4, 5, 9
+GUIDED_N, LOITER_N, LAND_N = CopterMode.GUIDED.number, CopterMode.LOITER.number, CopterMode.LAND.number
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -186,7 +191,7 @@ class NumberedAutopilot(CoreAutopilot):
 def test_flightlinks_own_procedures_are_not_interruptions_but_the_autopilots_acts_are() -> None:
     ap = NumberedAutopilot(Copter())
     a = Authority()
-    req = core.Requesting(ap, a, lambda: ap.t, threading.Lock())
+    req = Requesting(ap, a, lambda: ap.t, threading.Lock())
     reasons: list[str] = []
 
     def look() -> None:
@@ -204,16 +209,16 @@ def test_flightlinks_own_procedures_are_not_interruptions_but_the_autopilots_act
 
     ap._advance = advance
     look()
-    cfg = core.ActionConfig()
-    assert core.arm(req, cfg)[0] and core.takeoff(req, cfg, 1.0, core.Limits())[0]
-    assert core.set_mode(req, cfg, "LOITER")[0] and core.set_mode(req, cfg, "GUIDED")[0]
+    cfg = procedures.ActionConfig()
+    assert procedures.arm(req, cfg)[0] and procedures.takeoff(req, cfg, 1.0, Limits())[0]
+    assert procedures.set_mode(req, cfg, "LOITER")[0] and procedures.set_mode(req, cfg, "GUIDED")[0]
     assert reasons == [] and a.foreign_mode == ""
     # the RC pilot flips to LOITER: not ours
     ap.c.set_mode("LOITER", LOITER_N)
     advance(0.2)
     assert len(reasons) == 1 and "mode LOITER set by another" in reasons[0] and a.foreign_mode == "LOITER"
     a.take_back()
-    assert core.land(req, cfg)[0]
+    assert procedures.land(req, cfg)[0]
     ap.wait_until(lambda s: not s.armed, 15.0)
     assert len(reasons) == 2 and "disarmed by the autopilot" in reasons[1]  # the auto-disarm after touchdown
 
@@ -240,7 +245,7 @@ def test_the_silence_clock_starts_at_flightlinks_start() -> None:
 
 
 def test_the_silence_rule_before_any_command_with_the_default_start() -> None:
-    g = Gate(hover_after_s=0.3, land_after_s=5.0)  # start defaults to 0 on the caller's clock
+    g = Gate(**{**GATE, "hover_after_s": 0.3, "land_after_s": 5.0})  # start defaults to 0 on the caller's clock
     assert g.check_silence(0.01, True) is Silence.NONE
 
 
@@ -273,10 +278,10 @@ def test_burst_log_says_once_per_burst_and_how_many_it_kept_quiet() -> None:
 
 def test_consent_needed_by_the_right_actions() -> None:
     s = Sender(ARB)
-    assert core.needs_consent(s(Action.ARM, 1)) and core.needs_consent(s(Action.TAKEOFF, 2))
-    assert core.needs_consent(s(Action.SET_MODE, 3, mode="LOITER"))
-    assert not core.needs_consent(s(Action.SET_MODE, 4, mode="LAND"))
-    assert not any(core.needs_consent(s(a, 5)) for a in (Action.HOVER, Action.LAND, Action.DISARM, Action.NONE))
+    assert needs_consent(s(Action.ARM, 1)) and needs_consent(s(Action.TAKEOFF, 2))
+    assert needs_consent(s(Action.SET_MODE, 3, mode="LOITER"))
+    assert not needs_consent(s(Action.SET_MODE, 4, mode="LAND"))
+    assert not any(needs_consent(s(a, 5)) for a in (Action.HOVER, Action.LAND, Action.DISARM, Action.NONE))
 
 
 # ---------------------------------------------------------------------------------------------------------

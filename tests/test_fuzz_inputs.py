@@ -28,7 +28,6 @@ import zenoh
 
 from common.autopilot import sim_args
 from common.bus import encoding_for
-from common.cli import query_status
 from common.keys import STREAMS, Stream
 from common.messages import (
     Action,
@@ -53,6 +52,7 @@ from common.messages import (
 from tests.fuzz import Fuzzed, Mutation, fuzz_payloads, hostile_payloads
 from tests.samples import samples
 from tests.support import Mesh, ServiceProcess
+from tools.status import query_status
 
 N = int(os.environ.get("OMNIRACE_FUZZ_N", "300"))
 

@@ -20,7 +20,7 @@ from services.gesture.datasets import (
     read_omnirace_file,
     write_omnirace_rows,
 )
-from services.gesture.tools import eval_
+from tools.gesture import eval_
 
 
 def _write_keypoints(folder: Path, rows: list[str], names: str = "Open\nClose\nPointer\nOK\n") -> Path:
@@ -119,7 +119,7 @@ def test_eval_cli_prints_overall_accuracy_last(tmp_path: Path, capsys: pytest.Ca
 
 def test_eval_cli_reports_bad_rows_with_exit_code_2(tmp_path: Path) -> None:
     (tmp_path / "gesture_one.csv").write_text("[1 2]," * 20 + "[1 2]\nbroken\n", encoding="utf-8")
-    proc = subprocess.run([sys.executable, "-m", "services.gesture", "eval", "--data", str(tmp_path),
+    proc = subprocess.run([sys.executable, "-m", "tools.cli", "gesture", "eval", "--data", str(tmp_path),
                            "--format", "omnirace-csv"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2, proc.stderr
     assert "gesture_one.csv:2: expected 21 cells" in proc.stderr
@@ -134,7 +134,7 @@ def _keypoint_accuracy(shared: Path, capsys: pytest.CaptureFixture[str]) -> floa
     return float(last.split()[2])
 
 
-@pytest.mark.xfail(strict=False, reason="issue 6 target (98 %) not reached yet: the shipped synthetic-trained model "
+@pytest.mark.xfail(strict=False, reason="the 98 % target not reached yet: the shipped synthetic-trained model "
                                         "measures 93.98 % (one 94.0, five 93.9, okay 100, none 93.4; "
                                         "services/gesture/model/MODEL_CARD.md)")
 def test_shared_keypoints_target(shared: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -1,4 +1,4 @@
-"""The synthetic hand produces each shape as ARCHITECTURE §4 defines it, posed and projected consistently."""
+"""The synthetic hand produces each shape as docs/design.md (Gestures) defines it, posed and projected consistently."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from common.geometry import rpy_to_matrix
 from common.messages import GestureLabel, Handedness, HandLandmark, Intrinsics
 from services.gesture import handmodel as hm
 
-# ARCHITECTURE §4: which digits are extended (thumb, index, middle, ring, pinky)
+# docs/design.md, Gestures: which digits are extended (thumb, index, middle, ring, pinky)
 EXPECTED = {
     GestureLabel.ONE: (0, 1, 0, 0, 0),
     GestureLabel.TWO: (0, 1, 1, 0, 0),
@@ -101,7 +101,7 @@ def test_render_pose_position_and_projection() -> None:
     assert px[HandLandmark.THUMB_TIP, 0] > px[HandLandmark.PINKY_TIP, 0]
     nm = n.landmarks_m.astype(np.float64)
     normal = np.cross(nm[HandLandmark.PINKY_MCP] - nm[0], nm[HandLandmark.INDEX_MCP] - nm[0])  # AC x AB
-    assert normal[2] > 0  # §5's Z leaves a right hand through its back: away from a camera the palm faces
+    assert normal[2] > 0  # the palm frame's Z leaves a right hand through its back: away from a camera the palm faces
     # the pose matrix is the documented rotation
     assert np.allclose(pose.matrix(), rpy_to_matrix(0, 0, 0) @ pose.matrix())
     # a left hand is the mirror image (about the palm centre's vertical line in the neutral pose)

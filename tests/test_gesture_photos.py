@@ -11,7 +11,7 @@ import pytest
 from common.messages import GestureLabel
 from services.gesture.core import DEFAULT_WEIGHTS
 from services.gesture.datasets import read_omnirace_csv
-from services.gesture.tools import classify, eval_, record
+from tools.gesture import classify, eval_, record
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -51,6 +51,24 @@ def test_core_threshold_and_lost_hand() -> None:
     assert lost.label is GestureLabel.NONE and not lost.hand_detected and lost.confidence == 0.0
 
 
+def test_the_core_and_the_service_have_one_threshold_default() -> None:
+    from services.gesture.main import GestureConfig
+
+    assert GestureCore(Classifier.load()).threshold == GestureConfig().gesture_threshold
+
+
+def test_the_bus_settings_are_validated_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    from common.bus import BusConfig
+    from common.config import from_namespace
+    from services.gesture.main import GestureConfig
+
+    checked = []
+    original = BusConfig.validate
+    monkeypatch.setattr(BusConfig, "validate", lambda self: (checked.append(self), original(self))[1])
+    from_namespace(GestureConfig, environ={})
+    assert len(checked) == 1
+
+
 def test_single_hand_fast_path_matches_the_batch_path() -> None:
     clf = Classifier.load()
     data = hm.synthesize_dataset(300, np.random.default_rng(5))
@@ -148,9 +166,9 @@ def test_benchmark_inference() -> None:
 
 
 def test_bench_gesture_prints_the_median(capsys: pytest.CaptureFixture[str]) -> None:
-    """`omnirace bench gesture` (services.gesture.bench:main) checks its fast path against the batch path, then
+    """`omnirace bench gesture` (tools.bench.gesture:main) checks its fast path against the batch path, then
     prints figures; the median per hand is its last line."""
-    from services.gesture.bench import main as bench_main
+    from tools.bench.gesture import main as bench_main
 
     assert bench_main(["--calls", "200", "--runs", "3"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
@@ -163,7 +181,7 @@ def test_bench_gesture_prints_the_median(capsys: pytest.CaptureFixture[str]) -> 
 def test_record_from_the_live_hand_stream(mesh: Mesh, tmp_path) -> None:
     """`gesture record` subscribes to `hand` on the mesh and writes canonical rows until --count."""
     from services.gesture.datasets import read_omnirace_csv
-    from services.gesture.tools import record
+    from tools.gesture import record
 
     result: dict[str, int] = {}
 

@@ -137,7 +137,7 @@ def both(hand_model: Path):
 
 
 def video_frames(shared: Path, name: str) -> list[np.ndarray]:
-    from services.handpose.bench import load_frames
+    from tools.bench.handpose import load_frames
 
     path = shared / VIDEOS / name
     if not path.is_file():
@@ -263,7 +263,7 @@ def test_config_names_backend_threads_and_variant(tmp_path: Path, monkeypatch: p
 
 def test_bench_prints_a_row_per_video_model_and_backend(both, hand_model: Path, shared: Path,
                                                         capsys: pytest.CaptureFixture[str]) -> None:
-    from services.handpose import bench
+    from tools.bench import handpose as bench
 
     video = shared / VIDEOS / "samples_hand_landmarker_test_video.mp4"
     assert bench.main(["handpose", str(video), "--hand-model", str(hand_model), "--lite-model", str(hand_model),

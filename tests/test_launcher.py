@@ -17,14 +17,14 @@ SUBSET = ["gesture", "arbiter"]
 
 def test_run_starts_each_service_as_a_process_and_ctrl_c_stops_them_all(mesh: Mesh):
     lines: list[str] = []
-    launcher = subprocess.Popen([sys.executable, "-m", "common.cli", "run", "--only", *SUBSET],
+    launcher = subprocess.Popen([sys.executable, "-m", "tools.cli", "run", "--only", *SUBSET],
                                 env=mesh.env(), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     reader = threading.Thread(target=lambda: lines.extend(line.rstrip("\n") for line in launcher.stdout), daemon=True)
     reader.start()
     try:
         for name in SUBSET:
             mesh.wait_alive(name, timeout=60)
-        status = subprocess.run([sys.executable, "-m", "common.cli", "status", "--json"], env=mesh.env(), cwd=REPO,
+        status = subprocess.run([sys.executable, "-m", "tools.cli", "status", "--json"], env=mesh.env(), cwd=REPO,
                                 capture_output=True, text=True, timeout=60)
         rows = {r["service"]: r for r in map(json.loads, status.stdout.splitlines())}
         assert set(SUBSET) <= set(rows)
@@ -51,6 +51,6 @@ def test_run_starts_each_service_as_a_process_and_ctrl_c_stops_them_all(mesh: Me
 
 
 def test_run_rejects_an_unknown_service(mesh: Mesh):
-    out = subprocess.run([sys.executable, "-m", "common.cli", "run", "--only", "camera"], env=mesh.env(), cwd=REPO,
+    out = subprocess.run([sys.executable, "-m", "tools.cli", "run", "--only", "camera"], env=mesh.env(), cwd=REPO,
                          capture_output=True, text=True, timeout=30)
     assert out.returncode == 2 and "invalid choice" in out.stderr

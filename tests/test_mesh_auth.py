@@ -171,7 +171,7 @@ def test_a_process_with_another_secret_is_refused_and_the_operators_console_stil
     with mesh.session() as own:
         operator = Operator(own, mesh.cfg)
         epoch = operator.epoch()
-        spy = subprocess.Popen([sys.executable, "-m", "common.cli", "spy", "**", "--timeout", str(LISTEN_S)],
+        spy = subprocess.Popen([sys.executable, "-m", "tools.cli", "spy", "**", "--timeout", str(LISTEN_S)],
                                env=spy_env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         with zenoh.open(zenoh_config(wrong_cfg, None)) as s:
             intruder = Intruder(s, operator.command_key, epoch)
@@ -179,10 +179,10 @@ def test_a_process_with_another_secret_is_refused_and_the_operators_console_stil
             heard = intruder.heard()
             linked = list(s.info.peers_zid())
         spied, spy_err = spy.communicate(timeout=30)
-        wrong_console = subprocess.run([sys.executable, "-m", "common.cli", "command", "arm", "--timeout", "3"],
+        wrong_console = subprocess.run([sys.executable, "-m", "tools.cli", "command", "arm", "--timeout", "3"],
                                        env=wrong_env, cwd=REPO, capture_output=True, text=True, timeout=60)
         t_right = time.time()
-        right_console = subprocess.run([sys.executable, "-m", "common.cli", "command", "arm", "--timeout", "15"],
+        right_console = subprocess.run([sys.executable, "-m", "tools.cli", "command", "arm", "--timeout", "15"],
                                        env=mesh.env(), cwd=REPO, capture_output=True, text=True, timeout=60)
         operator.console.until("the copter armed", lambda t: t.armed, 10)
     rows, armed = armed_rows(sim, trajectory)

@@ -9,7 +9,6 @@ import msgspec
 import numpy as np
 import pytest
 
-from common.cli import render_schemas
 from common.keys import STREAMS, Keys, Stream, payload_for_key, stream_of, wrong_sender
 from common.messages import (
     MESSAGE_TYPES,
@@ -31,6 +30,7 @@ from common.messages import (
     to_builtins,
 )
 from tests.samples import samples
+from tools.schemas import render_schemas
 
 REPO = Path(__file__).resolve().parents[1]
 

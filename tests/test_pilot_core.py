@@ -11,6 +11,7 @@ import math
 import numpy as np
 import pytest
 
+from common.keys import Service
 from common.messages import (
     Action,
     CommandSource,
@@ -26,7 +27,7 @@ from common.messages import (
     new_header,
 )
 from services.arbiter.control import ControlMapping, PoseMapper, shape
-from services.arbiter.core import FLIGHTLINK, Arbiter, SafetyRules
+from services.arbiter.core import Arbiter, SafetyRules
 from services.arbiter.grammar import load_grammar
 from services.gesture.handmodel import NoneShape
 from services.handpose.core import pose_from_points, project
@@ -251,7 +252,7 @@ def setup_run(track: str = "short") -> tuple[Pilot, Vehicle, Arbiter, list[float
     clock = [1000.0]
     arbiter = Arbiter(load_grammar(None), ControlMapping(), SafetyRules(max_age_s=0.0),
                       clock=lambda: clock[0], wall=lambda: clock[0])
-    arbiter.service_alive(FLIGHTLINK, True)
+    arbiter.service_alive(Service.FLIGHTLINK, True)
     pilot = Pilot(load_track(track), HandSynth(), PilotParams(speed=3))
     return pilot, Vehicle(), arbiter, clock
 
@@ -343,3 +344,18 @@ def test_pilot_config_errors_name_the_flag(argv, needle, capsys):
     with pytest.raises(SystemExit) as e:
         load(PilotConfig, argv, "omnirace pilot", "")
     assert e.value.code == 2 and needle in capsys.readouterr().err
+
+
+def test_pilot_config_validates_its_nested_settings_once_and_takes_the_cores_defaults(monkeypatch):
+    from common.bus import BusConfig
+    from common.config import from_namespace
+    from services.pilot.main import PilotConfig
+
+    checked = []
+    for cls in (BusConfig, ControlMapping):
+        original = cls.validate
+        monkeypatch.setattr(cls, "validate", lambda self, original=original: (checked.append(type(self)),
+                                                                            original(self))[1])
+    cfg = from_namespace(PilotConfig, environ={})
+    assert sorted(c.__name__ for c in checked) == ["BusConfig", "ControlMapping"]
+    assert (cfg.speed, cfg.cruise) == (PilotParams().speed, SteerParams().cruise)

@@ -13,10 +13,11 @@ import zenoh
 from common.bus import encoding_for
 from common.keys import STREAMS, Keys, Stream, stream_of
 from common.messages import Action, Command, CommandSource, Hand, Header, Setpoint, decode, encode, new_header
-from common.record import CommandRewriter, Recorded, Recorder, read, read_messages
+from common.record import Recorded, Recorder, read, read_messages
 from tests.fuzz import hostile_payloads
 from tests.samples import samples
 from tests.support import REPO, Mesh
+from tools.record import CommandRewriter
 
 
 def test_record_keeps_every_payload_and_replay_publishes_it_again(mesh: Mesh, tmp_path):
@@ -26,7 +27,7 @@ def test_record_keeps_every_payload_and_replay_publishes_it_again(mesh: Mesh, tm
         payloads.append(encode(Hand(header=new_header("test", i), detected=False)))
         if i % 4 == 0:
             payloads.append(b"\x00not msgpack %d" % i)
-    rec = subprocess.Popen([sys.executable, "-m", "common.cli", "record", "hand", "--out", str(out),
+    rec = subprocess.Popen([sys.executable, "-m", "tools.cli", "record", "hand", "--out", str(out),
                             "--count", str(len(payloads)), "--duration", "60"],
                            env=mesh.env(), cwd=REPO, stderr=subprocess.PIPE, text=True)
     with mesh.session() as s:
@@ -59,7 +60,7 @@ def test_record_keeps_every_payload_and_replay_publishes_it_again(mesh: Mesh, tm
 
         s.declare_subscriber(other.stream(Stream.HAND), on)
         env = mesh.env(OMNIRACE_VEHICLE="replayed")
-        rp = subprocess.run([sys.executable, "-m", "common.cli", "replay", str(out), "--speed", "4"],
+        rp = subprocess.run([sys.executable, "-m", "tools.cli", "replay", str(out), "--speed", "4"],
                             env=env, cwd=REPO, capture_output=True, text=True, timeout=60)
         assert rp.returncode == 0, rp.stderr
         assert done.wait(10), f"replayed {len(got)} of {len(payloads)}"
@@ -67,13 +68,13 @@ def test_record_keeps_every_payload_and_replay_publishes_it_again(mesh: Mesh, tm
 
 
 def test_replay_of_a_missing_file_is_one_clear_line(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "common.cli", "replay", str(tmp_path / "nope.mcap")],
+    out = subprocess.run([sys.executable, "-m", "tools.cli", "replay", str(tmp_path / "nope.mcap")],
                          cwd=REPO, capture_output=True, text=True, timeout=30)
     assert out.returncode == 2 and "no such file" in out.stderr and "Traceback" not in out.stderr
 
 
 def _recorder_proc(mesh: Mesh, out, count: int) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "common.cli", "record", "**", "--out", str(out),
+    return subprocess.Popen([sys.executable, "-m", "tools.cli", "record", "**", "--out", str(out),
                              "--count", str(count), "--duration", "60"],
                             env=mesh.env(), cwd=REPO, stderr=subprocess.PIPE, text=True)
 
@@ -144,7 +145,7 @@ class _Listen:
 
 
 def _replay(mesh: Mesh, path, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "common.cli", "replay", str(path), "--speed", "0", *args],
+    return subprocess.run([sys.executable, "-m", "tools.cli", "replay", str(path), "--speed", "0", *args],
                           env=mesh.env(), cwd=REPO, capture_output=True, text=True, timeout=60)
 
 

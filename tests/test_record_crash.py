@@ -126,7 +126,7 @@ def killed(request, tmp_path_factory) -> Iterator[Killed]:
     out = tmp_path_factory.mktemp("killed") / "killed.mcap"
     rng = np.random.default_rng(7)
     try:
-        rec = subprocess.Popen([sys.executable, "-m", "common.cli", "record", keyexpr, "--out", str(out)],
+        rec = subprocess.Popen([sys.executable, "-m", "tools.cli", "record", keyexpr, "--out", str(out)],
                                env=mesh.env(), cwd=REPO, stderr=subprocess.PIPE, text=True)
         try:
             with mesh.session() as s:
@@ -198,7 +198,7 @@ def test_replay_publishes_what_a_killed_recorder_kept_and_says_up_to_when(killed
     with killed.mesh.session() as s:
         s.declare_subscriber(killed.mesh.cfg.keys.stream(Stream.COMMAND),
                              lambda sample: notes.append(decode(sample.payload.to_bytes(), Command).note))
-        out = subprocess.run([sys.executable, "-m", "common.cli", "replay", str(killed.path), "--speed", "0",
+        out = subprocess.run([sys.executable, "-m", "tools.cli", "replay", str(killed.path), "--speed", "0",
                               "--include-commands"], env=killed.mesh.env(), cwd=REPO, capture_output=True,
                              text=True, timeout=120)
         assert out.returncode == 0, out.stderr
@@ -328,7 +328,7 @@ def test_a_file_that_is_not_mcap_is_one_clear_line(tmp_path):
     path.write_bytes(b"timestamp,key,payload\n1,hand,00\n")
     with pytest.raises(RecordingError, match="not an MCAP recording"):
         list(read(path))
-    out = subprocess.run([sys.executable, "-m", "common.cli", "replay", str(path)],
+    out = subprocess.run([sys.executable, "-m", "tools.cli", "replay", str(path)],
                          cwd=REPO, capture_output=True, text=True, timeout=60)
     assert out.returncode == 1 and "Traceback" not in out.stderr, out.stderr
     assert out.stderr.strip().splitlines() == [f"omnirace replay: {path}: not an MCAP recording"]
@@ -336,7 +336,7 @@ def test_a_file_that_is_not_mcap_is_one_clear_line(tmp_path):
 
 def test_a_recorder_stopped_with_sigterm_closes_its_file(mesh: Mesh, tmp_path):
     out = tmp_path / "stopped.mcap"
-    rec = subprocess.Popen([sys.executable, "-m", "common.cli", "record", "command", "--out", str(out)],
+    rec = subprocess.Popen([sys.executable, "-m", "tools.cli", "record", "command", "--out", str(out)],
                            env=mesh.env(), cwd=REPO, stderr=subprocess.PIPE, text=True)
     sent = []
     try:

@@ -14,16 +14,16 @@ from common.keys import Stream
 from common.messages import Action, Command, Gesture, MessageError, Telemetry, decode
 from common.process import LocalMesh
 from common.record import read_messages
-from services.bench.flying import arm_and_take_off, enter_control, link_ready, missing_models
-from services.bench.rig import Rig
 from services.pilot.core import REST
 from tests.support import REPO
+from tools.bench.flying import arm_and_take_off, enter_control, link_ready, missing_models
+from tools.bench.rig import Rig
 
 pytestmark = pytest.mark.slow
 
 
 def record(mesh: LocalMesh, out, keyexpr: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "common.cli", "record", keyexpr, "--out", str(out)],
+    return subprocess.Popen([sys.executable, "-m", "tools.cli", "record", keyexpr, "--out", str(out)],
                             env=mesh.env(), cwd=REPO, stderr=subprocess.PIPE, text=True)
 
 
@@ -119,7 +119,7 @@ def test_replaying_the_operator_gives_the_same_gesture_and_command_sequence(mesh
         wait_vehicle_ready(again)
         rec2 = record(again, second, "**")
         recorder_ready(again)
-        out = subprocess.run([sys.executable, "-m", "common.cli", "replay", str(first), "--only", "hand", "--retime"],
+        out = subprocess.run([sys.executable, "-m", "tools.cli", "replay", str(first), "--only", "hand", "--retime"],
                              env=again.env(), cwd=REPO, capture_output=True, text=True, timeout=300)
         assert out.returncode == 0, out.stderr
         stop(rec2)

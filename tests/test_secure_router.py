@@ -22,7 +22,6 @@ import zenoh
 
 from common.autopilot import sim_args
 from common.bus import Bus, BusConfig, find_free_port_base
-from common.cli import query_status
 from common.keys import Keys, Stream
 from common.messages import (
     Action,
@@ -39,6 +38,7 @@ from common.messages import (
 from services.flightlink.console import Console
 from tests.secure_deployment import client_config, make_deployment, refused, running_router, wait_matched
 from tests.support import ServiceProcess, service_env
+from tools.status import query_status
 
 VEHICLE = "securetest"
 KEYS = Keys(VEHICLE)

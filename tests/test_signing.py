@@ -7,7 +7,6 @@ copter's own status."""
 from __future__ import annotations
 
 import contextlib
-import os
 import stat
 import subprocess
 import sys
@@ -20,6 +19,8 @@ import pytest
 
 from common import autopilot
 from common.bus import Bus
+from common.mavlink import ARM_DISARM_FORCE as FORCE
+from common.mavlink import CopterMode, mavutil
 from common.messages import Action, CommandSource, Outcome, Telemetry
 from tests.support import REPO, Mesh
 from tests.test_flightlink_process import (
@@ -32,12 +33,9 @@ from tests.test_flightlink_process import (
     start_pair,
 )
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil
-
+mavutil = mavutil()
 mav = mavutil.mavlink
-FORCE = 21196  # ArduPilot's "force" magic number in param2 of COMPONENT_ARM_DISARM
-GUIDED, LAND = 4, 9
+GUIDED, LAND = CopterMode.GUIDED.number, CopterMode.LAND.number
 UNSIGNED_WARNING = "is unsigned: anything that can reach the link can command the vehicle"
 
 
@@ -60,7 +58,7 @@ def mesh(config_home: Path) -> Iterator[Mesh]:
 
 
 def tool(mesh: Mesh, *args: str, timeout: float = 40.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "common.cli", "autopilot", *args], cwd=REPO, env=mesh.env(),
+    return subprocess.run([sys.executable, "-m", "tools.cli", "autopilot", *args], cwd=REPO, env=mesh.env(),
                           capture_output=True, text=True, timeout=timeout)
 
 

@@ -15,7 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from services.sim.core import Copter, Landed, Mode, Result
+from common.mavlink import CopterMode, MavResult, mavutil
+from services.sim.core import Copter, Landed
 
 DT = 0.01
 SETPOINT_PERIOD = 0.1  # the recordings sent set-points and overrides at 10 Hz
@@ -58,9 +59,9 @@ def crossing(ts: list[float], vs: list[float], v0: float, target: float, frac: f
 
 def flying(height: float = 2.0) -> Copter:
     c = Copter()
-    assert c.set_mode("GUIDED", 4) is Result.ACCEPTED
-    assert c.arm() is Result.ACCEPTED
-    assert c.takeoff(height) is Result.ACCEPTED
+    assert c.set_mode("GUIDED", 4) is MavResult.ACCEPTED
+    assert c.arm() is MavResult.ACCEPTED
+    assert c.takeoff(height) is MavResult.ACCEPTED
     run(c, 6.0 + 1.5 * height)
     assert abs(c.altitude - height) < 0.1 and c.landed_state is Landed.IN_AIR
     return c
@@ -150,13 +151,13 @@ def test_guided_timeout_keeps_velocity_then_stops(char: dict) -> None:
     below = next(t for t, v in zip(ts, speeds, strict=True) if t > 2.0 and v < 0.1)
     assert near(below, rec["horiz_speed_below_0.1_after_last_tx_s"], 0.1)
     assert near(math.dist(start[:2], c.pos[:2]), rec["distance_after_last_tx_m"], 0.1)
-    assert c.mode is Mode.GUIDED and c.armed
+    assert c.mode is CopterMode.GUIDED and c.armed
 
 
 def _loiter(c: Copter) -> None:
     neutral = every(SETPOINT_PERIOD, lambda c: c.override_rc([1500, 1500, 1500, 1500, None, None, None, None]))
     run(c, 1.0, neutral)
-    assert c.set_mode("LOITER", 5) is Result.ACCEPTED
+    assert c.set_mode("LOITER", 5) is MavResult.ACCEPTED
     run(c, 2.0, neutral)
 
 
@@ -222,13 +223,13 @@ def test_rc_override_timeout_falls_back_to_the_receiver(char: dict) -> None:
     assert fell_back == pytest.approx(rec["rc_channels_fallback_after_last_override_s"], abs=0.12)
     assert chans[-1] == rec["rc_channels_after_fallback"]
     assert near(max(vd), rec["descent_rate_max_after_fallback"], 0.05)
-    assert c.mode is Mode.LOITER and c.armed and c.landed_state is Landed.ON_GROUND  # as recorded: still armed
+    assert c.mode is CopterMode.LOITER and c.armed and c.landed_state is Landed.ON_GROUND  # as recorded: still armed
 
 
 def test_land_descends_and_disarms(char: dict) -> None:
     rec = char["5_land"]
     c = flying(height=rec["alt_at_land_cmd"])
-    assert c.set_mode("LAND", 9) is Result.ACCEPTED
+    assert c.set_mode("LAND", 9) is MavResult.ACCEPTED
     ts, vd, armed = [], [], []
     run(c, 9.0, lambda c, t: (ts.append(t), vd.append(c.vel[2]), armed.append(c.armed)))
     assert near(max(vd), rec["descent_rate_steady_mps"], 0.1)
@@ -244,12 +245,8 @@ def _params(s: str) -> dict[str, float]:
 
 def test_command_results_match_the_recorded_acks(shared: Path) -> None:
     """Replay what the recording sent in scenarios 5 and 6 (refusals, modes, arming) and compare every ACK."""
-    import os
-
-    os.environ.setdefault("MAVLINK20", "1")
-    from pymavlink import mavutil  # only for ArduCopter's mode numbers; the core itself has no MAVLink
-
-    mav = mavutil.mavlink
+    pymavlink = mavutil()  # only for ArduCopter's mode numbers; the core itself has no MAVLink
+    mav = pymavlink.mavlink
     compared = 0
     for scenario in ("5_land", "6_bad_commands"):
         c = Copter()
@@ -262,15 +259,15 @@ def test_command_results_match_the_recorded_acks(shared: Path) -> None:
         for r in rows:
             cmd, p = int(r["command"]), _params(r["params"])
             if cmd == mav.MAV_CMD_DO_SET_MODE:
-                got = c.set_mode(mavutil.mode_mapping_acm.get(int(p["p2"])), int(p["p2"]))
+                got = c.set_mode(pymavlink.mode_mapping_acm.get(int(p["p2"])), int(p["p2"]))
             elif cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
                 got = c.arm() if p["p1"] else c.disarm()
             elif cmd == mav.MAV_CMD_NAV_TAKEOFF:
                 got = c.takeoff(p["p7"])
-                if got is Result.ACCEPTED:
+                if got is MavResult.ACCEPTED:
                     run(c, 9.0)
             else:
-                got = Result.UNSUPPORTED
+                got = MavResult.UNSUPPORTED
             assert got.value == r["ack_result_name"], f"{scenario} t={r['t_s']} {r['msg']} {r['note']}"
             compared += 1
             run(c, 0.5)
@@ -279,16 +276,25 @@ def test_command_results_match_the_recorded_acks(shared: Path) -> None:
     assert "No such mode 99" in texts and "No such mode 8" in texts
 
 
+def test_a_mode_it_does_not_fly_is_refused_like_an_unknown_number() -> None:
+    c = Copter()
+    for mode in (CopterMode.ACRO, CopterMode.AUTO, CopterMode.BRAKE):
+        assert c.set_mode(mode, mode.number) is MavResult.FAILED and c.mode is CopterMode.STABILIZE
+        assert [t.text for t in c.drain_texts()] == [f"No such mode {mode.number}"]
+    for mode in (CopterMode.ALT_HOLD, CopterMode.LOITER, CopterMode.POSHOLD, CopterMode.GUIDED):
+        assert c.set_mode(mode, mode.number) is MavResult.ACCEPTED and c.mode is mode
+
+
 def test_need_position_estimate_then_arm(char: dict) -> None:
     boot = char["1_boot_and_arm"]
     delay = 5.0
     c = Copter(position_estimate_after_s=delay)
-    assert c.set_mode("GUIDED", 4) is Result.ACCEPTED  # allowed without a position, as recorded
-    assert c.arm() is Result.FAILED
+    assert c.set_mode("GUIDED", 4) is MavResult.ACCEPTED  # allowed without a position, as recorded
+    assert c.arm() is MavResult.FAILED
     assert "Arm: Need Position Estimate" in boot["refusal_texts"]
     assert [t.text for t in c.drain_texts()] == ["Arm: Need Position Estimate"]
     run(c, delay)
-    assert c.arm() is Result.ACCEPTED and c.armed
+    assert c.arm() is MavResult.ACCEPTED and c.armed
 
 
 def test_disarm_delay_on_the_ground_and_forced_disarm() -> None:
@@ -300,17 +306,17 @@ def test_disarm_delay_on_the_ground_and_forced_disarm() -> None:
     run(c, 1.0)
     assert not c.armed  # DISARM_DELAY with the receiver's throttle low
     c = flying()
-    assert c.disarm(force=False) is Result.FAILED and c.armed
-    assert c.disarm(force=True) is Result.ACCEPTED and not c.armed
+    assert c.disarm(force=False) is MavResult.FAILED and c.armed
+    assert c.disarm(force=True) is MavResult.ACCEPTED and not c.armed
 
 
 def test_stabilize_needs_low_throttle_to_arm_and_no_position() -> None:
     c = Copter(position_estimate_after_s=100)
     c.override_rc([1500, 1500, 1500, 1500, None, None, None, None])
-    assert c.arm() is Result.FAILED
+    assert c.arm() is MavResult.FAILED
     assert [t.text for t in c.drain_texts()] == ["Arm: Throttle too high"]
     c.override_rc([None, None, 0, None, None, None, None, None])  # release: the receiver's 1000 again
-    assert c.arm() is Result.ACCEPTED  # STABILIZE needs no position estimate
+    assert c.arm() is MavResult.ACCEPTED  # STABILIZE needs no position estimate
 
 
 def test_guided_attitude_target_leans_and_times_out() -> None:
@@ -360,14 +366,14 @@ def test_mode_change_by_another_gcs_then_the_guided_stream_resumes(char: dict) -
     leg(2.0, 0.0)
     leg(4.0, 1.0)  # the recording's protocol: zero 2 s, then N 1 m/s; B's LOITER 4 s later
     assert near(c.vel[0], rec["vx_at_loiter_cmd"], 0.05)
-    assert c.set_mode("LOITER", 5) is Result.ACCEPTED  # from B: commands are not restricted to the GCS sysid
+    assert c.set_mode("LOITER", 5) is MavResult.ACCEPTED  # from B: commands are not restricted to the GCS sysid
     answers.clear()
     leg(rec["B_guided_cmd_s"] - rec["B_loiter_cmd_s"], 1.0)
     assert answers and not any(answers) and c.drain_texts() == []  # ignored, silently
     below = next(t for t, v in zip(ts, vx, strict=True) if v < 0.1)
     assert near(below, rec["loiter_speed_below_0.1_after_s"], 0.2)
     assert abs(c.vel[0]) < 0.05
-    assert c.set_mode("GUIDED", 4) is Result.ACCEPTED
+    assert c.set_mode("GUIDED", 4) is MavResult.ACCEPTED
     answers.clear()
     leg(5.0, 1.0, offset=rec["first_A_setpoint_after_guided_cmd_s"])
     assert all(answers)

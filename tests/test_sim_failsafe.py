@@ -17,7 +17,8 @@ from typing import Any
 import pytest
 
 from common.autopilot import GcsFailsafe
-from services.sim.core import Copter, Landed, Mode, Result, Severity
+from common.mavlink import CopterMode, MavResult
+from services.sim.core import Copter, Landed, Severity
 from services.sim.link import SimEndpoint
 from tests.support import Mesh
 from tests.test_sim_core import DT, SETPOINT_PERIOD, flying, near, run
@@ -42,7 +43,7 @@ class Track:
     """What the copter did after a moment: (time since, north, east, altitude, velocity, mode, armed, landed)."""
 
     def __init__(self) -> None:
-        self.rows: list[tuple[float, float, float, float, list[float], Mode, bool, Landed]] = []
+        self.rows: list[tuple[float, float, float, float, list[float], CopterMode, bool, Landed]] = []
 
     def __call__(self, c: Copter, t: float) -> None:
         self.rows.append((t, c.pos[0], c.pos[1], c.altitude, list(c.vel), c.mode, c.armed, c.landed_state))
@@ -81,8 +82,8 @@ def test_gcs_failsafe_land_matches_recording_7(char: dict, texts_7: dict[str, in
     last_hb = c.now
     track = Track()
     # silence from the GCS; the set-points go on (they do not keep the failsafe off) until the mode changes
-    run(c, 20.0, lambda c, t: (c.set_velocity(0, 0, 0, None) if c.mode is Mode.GUIDED else None, track(c, t)))
-    t_land = track.first(lambda r: r[5] is Mode.LAND)
+    run(c, 20.0, lambda c, t: (c.set_velocity(0, 0, 0, None) if c.mode is CopterMode.GUIDED else None, track(c, t)))
+    t_land = track.first(lambda r: r[5] is CopterMode.LAND)
     assert t_land == pytest.approx(rec["mode_LAND_heartbeat_after_last_hb_s"], abs=0.25)
     texts = c.drain_texts()
     failsafe = next(t for t in texts if t.text == rec["failsafe_statustext"])
@@ -129,7 +130,7 @@ def test_gcs_failsafe_rtl_matches_recording_8(char: dict) -> None:
     assert near(c.pos[0], rec["pos_at_failsafe"][0], 0.05)
     track = Track()
     run(c, 60.0, track)
-    t_rtl = track.first(lambda r: r[5] is Mode.RTL)
+    t_rtl = track.first(lambda r: r[5] is CopterMode.RTL)
     assert t_rtl == pytest.approx(rec["mode_RTL_heartbeat_after_last_hb_s"], abs=0.25)
     assert rec["failsafe_statustext"] in [t.text for t in c.drain_texts()]
     rows = [(r[0] - t_rtl, *r[1:]) for r in track.rows if r[0] >= t_rtl]
@@ -174,7 +175,7 @@ def test_no_failsafe_before_the_gcs_is_heard_or_when_disabled(char: dict) -> Non
     disabled.gcs_seen()
     run(disabled, 3 * timeout)
     for c in (never_heard, disabled):
-        assert c.mode is Mode.GUIDED and c.armed and not c.gcs_failsafe and c.altitude > 1.9
+        assert c.mode is CopterMode.GUIDED and c.armed and not c.gcs_failsafe and c.altitude > 1.9
 
 
 def test_failsafe_timeout_parameter_and_rc_override_keep_it_off(char: dict) -> None:
@@ -183,55 +184,55 @@ def test_failsafe_timeout_parameter_and_rc_override_keep_it_off(char: dict) -> N
     c.gcs_seen()
     # RC overrides from the GCS count as contact (heartbeats do not come here)
     run(c, 6.0, lambda c, t: c.override_rc([None] * 8) if round(t / DT) % 50 == 0 else None)
-    assert c.mode is Mode.GUIDED
+    assert c.mode is CopterMode.GUIDED
     run(c, 1.9)
-    assert c.mode is Mode.GUIDED
+    assert c.mode is CopterMode.GUIDED
     run(c, 0.2)
-    assert c.mode is Mode.LAND and c.gcs_failsafe
+    assert c.mode is CopterMode.LAND and c.gcs_failsafe
     assert c.rc_override == [None] * 8  # the failsafe hands control back to the receiver
 
 
 def test_failsafe_on_the_ground_disarms_and_disarmed_does_nothing(char: dict) -> None:
     timeout = char["7_gcs_failsafe_land"]["params"]["FS_GCS_TIMEOUT"]
     c = failsafe_copter(char, GcsFailsafe.RTL)
-    assert c.set_mode("LAND", 9) is Result.ACCEPTED
+    assert c.set_mode("LAND", 9) is MavResult.ACCEPTED
     with_gcs(c, 8.0, setpoints=False)
     assert c.landed and not c.armed
     c.drain_texts()
     run(c, 3 * timeout)
-    assert c.mode is Mode.LAND and not c.armed and c.drain_texts() == []  # disarmed: no RTL, nothing
+    assert c.mode is CopterMode.LAND and not c.armed and c.drain_texts() == []  # disarmed: no RTL, nothing
     armed_on_ground = Copter()
     armed_on_ground.set_param("FS_GCS_ENABLE", float(GcsFailsafe.RTL))
     armed_on_ground.set_param("DISARM_DELAY", 0.0)
     armed_on_ground.set_mode("GUIDED", 4)
-    assert armed_on_ground.arm() is Result.ACCEPTED
+    assert armed_on_ground.arm() is MavResult.ACCEPTED
     armed_on_ground.gcs_seen()
     run(armed_on_ground, timeout + 0.2)
-    assert not armed_on_ground.armed and armed_on_ground.mode is Mode.GUIDED
+    assert not armed_on_ground.armed and armed_on_ground.mode is CopterMode.GUIDED
 
 
 def test_failsafe_during_a_landing_follows_fs_options(char: dict) -> None:
     """FS_GCS_ENABLE=1 while LAND is under way: ArduCopter returns (RTL) unless FS_OPTIONS has "continue if
     landing" (8) set; the default 16 has not."""
     assert char["7_gcs_failsafe_land"]["params"]["FS_OPTIONS"] == 16
-    for options, mode in ((16, Mode.RTL), (16 | 8, Mode.LAND)):
+    for options, mode in ((16, CopterMode.RTL), (16 | 8, CopterMode.LAND)):
         c = flying(height=8.0)
         c.set_param("FS_GCS_ENABLE", float(GcsFailsafe.RTL))
         c.set_param("FS_OPTIONS", options)
         c.gcs_seen()
-        assert c.set_mode("LAND", 9) is Result.ACCEPTED
+        assert c.set_mode("LAND", 9) is MavResult.ACCEPTED
         run(c, c.param("FS_GCS_TIMEOUT") + 0.2)
         assert c.gcs_failsafe and c.mode is mode and c.armed, options
 
 
 def test_failsafe_leaves_pilot_modes_alone_with_fs_options_16(char: dict) -> None:
     assert char["7_gcs_failsafe_land"]["params"]["FS_OPTIONS"] == 16
-    for options, mode in ((16, Mode.LOITER), (0, Mode.LAND)):
+    for options, mode in ((16, CopterMode.LOITER), (0, CopterMode.LAND)):
         c = failsafe_copter(char, GcsFailsafe.LAND)
         # a pilot on the radio holds the throttle centred (SITL's own receiver gives 1000)
         c.params = dataclasses.replace(c.params, receiver=(1500, 1500, 1500, 1500, 1800, 1000, 1000, 1800))
         c.set_param("FS_OPTIONS", options)
-        assert c.set_mode("LOITER", 5) is Result.ACCEPTED
+        assert c.set_mode("LOITER", 5) is MavResult.ACCEPTED
         c.gcs_seen()
         run(c, 6.0)
         assert c.gcs_failsafe and c.mode is mode, options
@@ -245,7 +246,7 @@ def test_each_failsafe_option_lands_or_returns() -> None:
         c.set_param("FS_GCS_ENABLE", float(action))
         c.gcs_seen()
         run(c, c.param("FS_GCS_TIMEOUT") + 0.2)
-        assert c.mode in (Mode.RTL, Mode.LAND), action
+        assert c.mode in (CopterMode.RTL, CopterMode.LAND), action
         run(c, 90.0)
         assert not c.armed and c.landed_state is Landed.ON_GROUND, action
 

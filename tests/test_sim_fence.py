@@ -15,7 +15,8 @@ from typing import Any
 import pytest
 
 from common.autopilot import FenceAction
-from services.sim.core import Copter, Landed, Mode, Result, Severity
+from common.mavlink import CopterMode, MavResult
+from services.sim.core import Copter, Landed, Severity
 from tests.support import Mesh
 from tests.test_sim_core import DT, SETPOINT_PERIOD, flying, near, run
 from tests.test_sim_link import ack, connect, free_tcp_port, mav, send
@@ -47,7 +48,7 @@ def fenced(rec: dict) -> Copter:
 
 class Track:
     def __init__(self) -> None:
-        self.rows: list[tuple[float, float, float, float, float, Mode, Any]] = []  # t, n, e, alt, |v_h|, mode, flown
+        self.rows: list[tuple[float, float, float, float, float, CopterMode, Any]] = []  # t, n, e, alt, |v_h|, mode, flown
 
     def __call__(self, c: Copter, t: float) -> None:
         self.rows.append((t, c.pos[0], c.pos[1], c.altitude, math.hypot(c.vel[0], c.vel[1]), c.mode,
@@ -82,7 +83,7 @@ def test_altitude_fence_with_avoidance_levels_off_at_the_margin(char: dict) -> N
     for t, vz in rec["position_target_vz_every_0.5s"][1:6]:  # the limited target, as POSITION_TARGET showed it
         flown = min(track.rows, key=lambda r: abs(r[0] - t))[6]
         assert flown[2] == pytest.approx(vz, abs=0.12), t
-    assert c.mode is Mode.GUIDED and c.drain_texts() == [] and c.fence_breach_count == 0
+    assert c.mode is CopterMode.GUIDED and c.drain_texts() == [] and c.fence_breach_count == 0
     assert rec["statustext_during_climb"] == [t for t in rec["statustext_during_climb"] if t.startswith("EKF3")]
 
 
@@ -100,7 +101,7 @@ def test_circle_fence_with_avoidance_stops_at_the_margin(char: dict) -> None:
         if t < 5.5:
             flown = min(track.rows, key=lambda r: abs(r[0] - t))[6]
             assert flown[0] == pytest.approx(vx, abs=0.3), t
-    assert c.mode is Mode.GUIDED and rec["statustext_during_leg"] == [] and c.drain_texts() == []
+    assert c.mode is CopterMode.GUIDED and rec["statustext_during_leg"] == [] and c.drain_texts() == []
 
 
 def test_altitude_breach_without_avoidance_rtl_then_manual_recovery(char: dict, shared: Path) -> None:
@@ -109,7 +110,7 @@ def test_altitude_breach_without_avoidance_rtl_then_manual_recovery(char: dict, 
     c = fenced(rec)
     track = Track()
     answers = stream(c, 0.0, -1.0, rec["breach_statustext_s"] - rec["climb_leg_start_s"] + 4.0, track)
-    breach = next(r for r in track.rows if r[5] is Mode.RTL)
+    breach = next(r for r in track.rows if r[5] is CopterMode.RTL)
     assert breach[3] == pytest.approx(rec["alt_at_breach_mode_change_m"], abs=0.1)
     got = c.drain_texts()
     assert [t.text for t in got[:2]] == rec["breach_statustext"]
@@ -128,13 +129,13 @@ def test_altitude_breach_without_avoidance_rtl_then_manual_recovery(char: dict, 
     assert len(ours) == 1
     # back to GUIDED while RTL is still the fence's action: accepted; the climb now goes on well past the fence
     assert rec["guided_again_ack"] == "ACCEPTED" and cleared < rec["guided_again_cmd_s"]
-    assert c.set_mode("GUIDED", 4) is Result.ACCEPTED
+    assert c.set_mode("GUIDED", 4) is MavResult.ACCEPTED
     stream(c, 0.0, 0.0, rec["second_climb_start_s"] - rec["guided_again_cmd_s"])
     stream(c, 0.0, -1.0, rec["second_climb_mode_change_s"] - rec["second_climb_start_s"])
-    assert c.mode is Mode.GUIDED and c.altitude == pytest.approx(rec["second_climb_alt_at_mode_change"], rel=0.05)
+    assert c.mode is CopterMode.GUIDED and c.altitude == pytest.approx(rec["second_climb_alt_at_mode_change"], rel=0.05)
     assert c.fence_breach_count == 2  # counted (FENCE_STATUS), but no text and no action in the recovery window
     assert [t.text for t in c.drain_texts()] == []
-    assert c.set_mode("LAND", 9) is Result.ACCEPTED
+    assert c.set_mode("LAND", 9) is MavResult.ACCEPTED
     assert [t.text for t in c.drain_texts()] == ["Manual recovery started"]
     assert [text for t, text, _ in texts if abs(t - rec["second_climb_mode_change_s"]) < 0.1] == [
         "Manual recovery started"]
@@ -146,7 +147,7 @@ def test_circle_breach_without_avoidance_returns_home_and_lands(char: dict, shar
     c = fenced(rec)
     track = Track()
     answers = stream(c, 2.0, 0.0, 12.0, track)
-    breach = next(r for r in track.rows if r[5] is Mode.RTL)
+    breach = next(r for r in track.rows if r[5] is CopterMode.RTL)
     assert breach[1] == pytest.approx(rec["dist_from_home_at_breach_m"], abs=0.25)
     got = [(t.text, t.severity) for t in c.drain_texts()]
     assert got == [(text, sev) for t, text, sev in texts if abs(t - rec["mode_change_s"]) < 0.1]
@@ -175,7 +176,7 @@ def test_fence_is_centred_on_where_it_armed_and_report_only_keeps_the_mode(char:
     c.set_param("FENCE_ENABLE", 0)
     stream(c, 2.0, 0.0, 5.0)
     stream(c, 0.0, 0.0, 2.0)
-    assert c.set_mode("LAND", 9) is Result.ACCEPTED
+    assert c.set_mode("LAND", 9) is MavResult.ACCEPTED
     run(c, 10.0)
     assert not c.armed
     away = c.pos[0]
@@ -183,12 +184,12 @@ def test_fence_is_centred_on_where_it_armed_and_report_only_keeps_the_mode(char:
     c.set_param("FENCE_ENABLE", 1)
     c.set_param("FENCE_ACTION", float(FenceAction.REPORT_ONLY))
     c.set_mode("GUIDED", 4)
-    assert c.arm() is Result.ACCEPTED and c.takeoff(2.0) is Result.ACCEPTED
+    assert c.arm() is MavResult.ACCEPTED and c.takeoff(2.0) is MavResult.ACCEPTED
     run(c, 9.0)
-    assert c.mode is Mode.GUIDED and c.fence_breach_count == 0  # 8+ m from the origin, at the new home
+    assert c.mode is CopterMode.GUIDED and c.fence_breach_count == 0  # 8+ m from the origin, at the new home
     stream(c, 2.0, 0.0, 8.0)
     assert c.pos[0] - away > c.param("FENCE_RADIUS")
-    assert c.fence_breach_count == 1 and c.mode is Mode.GUIDED
+    assert c.fence_breach_count == 1 and c.mode is CopterMode.GUIDED
     assert "Circle fence breached" in [t.text for t in c.drain_texts()]
 
 
@@ -233,13 +234,13 @@ def test_after_manual_recovery_the_backup_fence_20_m_further_acts_again(char: di
     rec = char["9c_fence_altitude_no_avoid"]
     c = fenced(rec)
     stream(c, 0.0, -1.0, 4.0)
-    assert c.mode is Mode.RTL and c.fence_breach_count == 1
+    assert c.mode is CopterMode.RTL and c.fence_breach_count == 1
     c.drain_texts()
-    assert c.set_mode("GUIDED", 4) is Result.ACCEPTED  # still above FENCE_ALT_MAX: manual recovery
+    assert c.set_mode("GUIDED", 4) is MavResult.ACCEPTED  # still above FENCE_ALT_MAX: manual recovery
     assert [t.text for t in c.drain_texts()] == ["Manual recovery started"]
     track = Track()
     stream(c, 0.0, -1.0, 30.0, track)
-    second = next(r for r in track.rows if r[5] is Mode.RTL)
+    second = next(r for r in track.rows if r[5] is CopterMode.RTL)
     # the first breach was at about FENCE_ALT_MAX; the backup fence sits 20 m above where it was
     assert second[3] == pytest.approx(c.param("FENCE_ALT_MAX") + 20.0, abs=1.0)
     assert second[0] > 10.0  # not within the manual-recovery window

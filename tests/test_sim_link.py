@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import socket
 import time
 from pathlib import Path
@@ -13,11 +12,10 @@ from typing import Any
 
 import pytest
 
+from common import mavlink
 from tests.support import Mesh
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil
-
+mavutil = mavlink.mavutil()
 mav = mavutil.mavlink
 
 

@@ -6,23 +6,22 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import time
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from common import mavlink
 from common.config import ConfigError
-from services.sim.core import Copter, Mode, Result
+from common.mavlink import CopterMode, MavResult
+from services.sim.core import Copter
 from services.sim.main import SimConfig
 from tests.support import Mesh
 from tests.test_sim_core import DT, flying, near, run
 from tests.test_sim_link import connect, free_tcp_port
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil
-
+mavutil = mavlink.mavutil()
 mav = mavutil.mavlink
 
 
@@ -67,7 +66,7 @@ def test_guid_timeout_and_land_speed_parameters_change_the_flight(char: dict) ->
     assert short.vel[0] < 0.5 * default.vel[0]
     c = short
     c.set_param("LAND_SPEED", 25.0)
-    assert c.set_mode("LAND", 9) is Result.ACCEPTED
+    assert c.set_mode("LAND", 9) is MavResult.ACCEPTED
     run(c, 3.0)
     assert c.vel[2] == pytest.approx(0.25, rel=0.05)
 
@@ -76,13 +75,13 @@ def test_disarm_delay_parameter() -> None:
     c = Copter()
     c.set_param("DISARM_DELAY", 3.0)
     c.set_mode("GUIDED", 4)
-    assert c.arm() is Result.ACCEPTED
+    assert c.arm() is MavResult.ACCEPTED
     run(c, 3.0 + 2 * DT)
     assert not c.armed
     c.set_param("DISARM_DELAY", 0.0)  # 0: never
     c.arm()
     run(c, 20.0)
-    assert c.armed and c.mode is Mode.GUIDED
+    assert c.armed and c.mode is CopterMode.GUIDED
 
 
 def test_param_option_is_validated() -> None:

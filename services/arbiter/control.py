@@ -15,14 +15,10 @@ import math
 from dataclasses import dataclass
 
 from common.config import ConfigError, option
+from common.geometry import wrap_angle
 from common.messages import PalmPose, Setpoint
 
 AXES = ("roll", "pitch", "yaw", "depth")
-
-
-def wrap(a: float) -> float:
-    """An angle in (-pi, pi]."""
-    return math.atan2(math.sin(a), math.cos(a))
 
 
 @dataclass(frozen=True)
@@ -113,16 +109,6 @@ class OneEuro:
         return self._x
 
 
-@dataclass(frozen=True)
-class PoseDelta:
-    """The filtered change of the hand from the neutral pose: radians and metres."""
-
-    roll: float
-    pitch: float
-    yaw: float
-    depth: float
-
-
 class PoseMapper:
     """Neutral pose, filters and the curve: `update(pose, t, speed)` is the setpoint for one hand frame."""
 
@@ -131,14 +117,12 @@ class PoseMapper:
         self.neutral: tuple[float, float, float, float] | None = None
         self._filters = {a: OneEuro(mapping.filter_min_cutoff_hz, mapping.filter_beta) for a in AXES}
         self._sign = {a: -1.0 if a in mapping.invert else 1.0 for a in AXES}
-        self.last_delta = PoseDelta(0.0, 0.0, 0.0, 0.0)
 
     def reset(self) -> None:
         """Forget the neutral pose: the next valid pose becomes it (entering CONTROL)."""
         self.neutral = None
         for f in self._filters.values():
             f.reset()
-        self.last_delta = PoseDelta(0.0, 0.0, 0.0, 0.0)
 
     def restart_filters(self) -> None:
         """After a gap in the hand stream the old derivative means nothing; keep the neutral pose."""
@@ -151,13 +135,12 @@ class PoseMapper:
             self.neutral = (pose.roll, pose.pitch, pose.yaw, depth)
         n_roll, n_pitch, n_yaw, n_depth = self.neutral
         raw = {
-            "roll": wrap(pose.roll - n_roll),
-            "pitch": wrap(pose.pitch - n_pitch),
-            "yaw": wrap(pose.yaw - n_yaw),
+            "roll": wrap_angle(pose.roll - n_roll),
+            "pitch": wrap_angle(pose.pitch - n_pitch),
+            "yaw": wrap_angle(pose.yaw - n_yaw),
             "depth": depth - n_depth,
         }
         d = {a: self._filters[a](raw[a], t) * self._sign[a] for a in AXES}
-        self.last_delta = PoseDelta(**d)
         m = self.m
         dz, clip = math.radians(m.dead_zone_deg), math.radians(m.clip_deg)
         lim = m.limits(speed)

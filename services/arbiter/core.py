@@ -1,11 +1,12 @@
-"""The arbiter's pure core: gestures + hand + telemetry + liveliness in, one `Command` out (ARCHITECTURE §6).
+"""The arbiter's pure core: gestures + hand + telemetry + liveliness in, one `Command` out (docs/design.md,
+Grammar and Safety).
 
 No bus here: the shell feeds messages and liveliness events in and publishes `command()` at a steady rate (and
-at once whenever an input changed the output, within `Pacer`'s bound). Time comes from injectable clocks, so
-every rule can be tested with a fake clock: `clock` (monotonic seconds, read when a message arrives) drives all
-timers and the CONTROL filters; `wall` (epoch seconds) is only compared with the capture time in message
-headers, to refuse a message whose age cannot be trusted. A sender's clock is never a time base: a skewed or
-stepped wall clock can refuse input, never freeze or speed up a filter.
+at once whenever an input changed the output, within the shell's bound on that rate). Time comes from
+injectable clocks, so every rule can be tested with a fake clock: `clock` (monotonic seconds, read when a
+message arrives) drives all timers and the CONTROL filters; `wall` (epoch seconds) is only compared with the
+capture time in message headers, to refuse a message whose age cannot be trusted. A sender's clock is never a
+time base: a skewed or stepped wall clock can refuse input, never freeze or speed up a filter.
 
 Nothing resumes by itself: the arbiter adopts flightlink's `control_epoch` only when the operator's gesture
 sequence arms, takes off or enters CONTROL, and leaves CONTROL (hover) as soon as telemetry shows another epoch,
@@ -26,6 +27,7 @@ from dataclasses import dataclass
 from typing import Any, get_args
 
 from common.config import ConfigError, option
+from common.keys import PERCEPTION, Service
 from common.messages import (
     Action,
     Command,
@@ -46,9 +48,8 @@ from services.arbiter.grammar import MAX_SPEED, MIN_SPEED, Grammar, Phase, Rule,
 
 log = logging.getLogger("omnirace.arbiter.core")
 
-STAGE = "arbiter"
-PERCEPTION_SERVICES = ("capture", "handpose", "gesture")
-FLIGHTLINK = "flightlink"
+STAGE = Service.ARBITER
+DEFAULT_TAKEOFF_HEIGHT_M = 2.0  # a take-off rule that names no height
 _ZERO = Setpoint()
 _DISCRETE = {
     RuleAction.ARM: Action.ARM,
@@ -127,8 +128,8 @@ class Arbiter:
         mapping: ControlMapping | None = None,
         safety: SafetyRules | None = None,
         *,
-        takeoff_height: float = 2.0,
-        speed: int = 1,
+        takeoff_height: float = DEFAULT_TAKEOFF_HEIGHT_M,
+        speed: int = MIN_SPEED,
         clock: Callable[[], float] = time.monotonic,
         wall: Callable[[], float] = time.time,
         first_command_id: int | None = None,
@@ -180,7 +181,6 @@ class Arbiter:
         self._cooldown_until = -math.inf
         # phase timers
         self._takeoff_since = 0.0
-        self._landing_since = 0.0
         self._ground_since: float | None = None
 
     # ------------------------------------------------------------------------------------------------------
@@ -247,7 +247,7 @@ class Arbiter:
         self._alive[service] = alive
         if previous is not None and previous != alive:
             log.warning("service %s %s", service, "is back" if alive else "is gone")
-            if service in PERCEPTION_SERVICES:
+            if service in PERCEPTION:
                 self._note = f"{service} {'back' if alive else 'gone'}"
         self._evaluate(now)
         return self._signature() != before
@@ -343,7 +343,7 @@ class Arbiter:
 
     def _link_refusal(self, now: float) -> str:
         """Why the vehicle cannot be commanded now, or ''."""
-        if not self._alive.get(FLIGHTLINK, False):
+        if not self._alive.get(Service.FLIGHTLINK, False):
             return "flightlink absent"
         if self._tele is None or now - self._tele_time > self.safety.telemetry_stale_s:
             return "vehicle state unknown: no fresh telemetry"
@@ -352,7 +352,7 @@ class Arbiter:
         return ""
 
     def _lost_services(self) -> list[str]:
-        return [s for s in PERCEPTION_SERVICES if self._alive.get(s) is False]
+        return [s for s in PERCEPTION if self._alive.get(s) is False]
 
     def _perception_problem(self, now: float) -> str:
         lost = self._lost_services()
@@ -575,7 +575,6 @@ class Arbiter:
             self._takeoff_since = now
             self._set_phase(Phase.TAKING_OFF, f"take-off to {height:g} m ({why})")
         elif action is RuleAction.LAND:
-            self._landing_since = now
             self._set_phase(Phase.LANDING, f"landing ({why})")
 
     def _refuse(self, what: str, why: str) -> None:
@@ -599,7 +598,6 @@ class Arbiter:
             # more per cooldown, so that its answer can never drive a storm of new commands
             return
         self._issue(Action.LAND, why, now)
-        self._landing_since = now
         self._set_phase(Phase.LANDING, f"landing: {why}")
 
     def _on_outcome(self, action: Action, command_id: int, ok: bool, message: str, now: float) -> None:
@@ -620,34 +618,3 @@ class Arbiter:
 
 def _clip(text: str) -> str:
     return text if len(text) <= _NOTE_MAX else text[: _NOTE_MAX - 1] + "…"
-
-
-class Pacer:
-    """A token bucket on the shell's publications at once: whatever the inputs do (telemetry that flaps, a flood
-    of outcomes), at most `rate_hz` of them a second on average, in bursts of `burst`. A change it holds back
-    goes out at `next_at`; the steady rate is not counted here."""
-
-    def __init__(self, rate_hz: float, burst: int = 10):
-        if rate_hz <= 0 or burst < 1:
-            raise ValueError(f"pacer needs a positive rate and burst, got {rate_hz} Hz, {burst}")
-        self.rate_hz = rate_hz
-        self.burst = burst
-        self._tokens = float(burst)
-        self._t: float | None = None
-
-    def _refill(self, now: float) -> None:
-        if self._t is not None:
-            self._tokens = min(float(self.burst), self._tokens + max(0.0, now - self._t) * self.rate_hz)
-        self._t = now
-
-    def take(self, now: float) -> bool:
-        """True: publish now. False: hold it back until `next_at(now)`."""
-        self._refill(now)
-        if self._tokens >= 1.0:
-            self._tokens -= 1.0
-            return True
-        return False
-
-    def next_at(self, now: float) -> float:
-        self._refill(now)
-        return now + max(0.0, (1.0 - self._tokens) / self.rate_hz)

@@ -1,4 +1,4 @@
-"""The gesture grammar as data: which gesture sequence does what in which state (ARCHITECTURE §6).
+"""The gesture grammar as data: which gesture sequence does what in which state (docs/design.md, Grammar).
 
 A TOML file (the default ships next to this module) is parsed into a `Grammar`; anything wrong in it is a
 `ConfigError` that names the file and the entry, so a user's typo never reaches the air.
@@ -164,8 +164,9 @@ def _control(raw: Any, source: str) -> ControlGestures:
     unknown = set(raw) - {"fly", "exit"}
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)} (expected ['exit', 'fly'])")
-    fly = _label(raw.get("fly", "five"), f"{where} fly")
-    exits = raw.get("exit", ["okay", "rock"])
+    default = ControlGestures()
+    fly = _label(raw["fly"], f"{where} fly") if "fly" in raw else default.fly
+    exits = raw.get("exit", list(default.exit))
     if not isinstance(exits, list):
         raise ConfigError(f"{where} exit must be a list of gestures")
     exit_labels = tuple(_label(g, f"{where} exit") for g in exits)

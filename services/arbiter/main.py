@@ -2,25 +2,22 @@
 
 from __future__ import annotations
 
-import math
 import threading
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import zenoh
-
 from common.bus import BusConfig
 from common.config import ConfigError, load, option
-from common.keys import Stream
+from common.keys import PERCEPTION, Service, Stream
 from common.messages import CommandSource
 from common.service import ServiceContext, run_service
 from services.arbiter.control import ControlMapping
-from services.arbiter.core import FLIGHTLINK, PERCEPTION_SERVICES, Arbiter, Pacer, SafetyRules
+from services.arbiter.core import DEFAULT_TAKEOFF_HEIGHT_M, Arbiter, SafetyRules
 from services.arbiter.grammar import MAX_SPEED, MIN_SPEED, load_grammar
 
-NAME = "arbiter"
+NAME = Service.ARBITER
+BURST = 10  # Commands sent back to back on changes before the rate cap holds one back
 
 
 @dataclass(frozen=True)
@@ -29,10 +26,10 @@ class ArbiterConfig:
     rate_hz: float = option(20.0, "minimum Command rate, Hz: one goes out at least this often, besides one at "
                                     "once whenever the output changes (flightlink treats silence as failure: >= 20)")
     max_rate_hz: float = option(150.0, "most Commands a second sent at once on a change, on average (bursts of "
-                                       "10), whatever the inputs do; above it a change waits for its turn")
+                                       f"{BURST}), whatever the inputs do; above it a change waits for its turn")
     grammar: Path | None = option(None, "gesture grammar TOML file (default: the one shipped with the arbiter)")
-    takeoff_height: float = option(2.0, "take-off height when the grammar rule names none, metres")
-    speed: int = option(1, "speed coefficient at start, 1..5 (the grammar's rock -> one..five changes it)")
+    takeoff_height: float = option(DEFAULT_TAKEOFF_HEIGHT_M, "take-off height when the grammar rule names none, metres")
+    speed: int = option(MIN_SPEED, "speed coefficient at start, 1..5 (the grammar's rock -> one..five changes it)")
     control: ControlMapping = option(factory=ControlMapping)
     safety: SafetyRules = option(factory=SafetyRules)
 
@@ -53,38 +50,20 @@ def setup(ctx: ServiceContext) -> None:
     cfg: ArbiterConfig = ctx.cfg
     grammar = load_grammar(cfg.grammar)
     core = Arbiter(grammar, cfg.control, cfg.safety, takeoff_height=cfg.takeoff_height, speed=cfg.speed)
-    lock = threading.Lock()
-    pub = ctx.bus.publisher(Stream.COMMAND, CommandSource.ARBITER)
+    lock = threading.RLock()  # the core's state; the steady publisher takes it for every Command it makes
     ctx.log.info("grammar %s: %d rules", grammar.source, len(grammar.rules))
 
-    period = 1.0 / cfg.rate_hz
-    last_published = [-math.inf]  # monotonic
-    pacer = Pacer(cfg.max_rate_hz)
-    held = [False]  # a change the pacer held back, due at its next token
-    held_back = [0]
-    wake = threading.Event()
-    ctx.on_stop(wake.set)
-
-    def publish_locked() -> None:
-        # a fresh header (next seq, new stamps) for every publication: flightlink refuses a repeated seq
-        pub.put(core.command(ctx.next_seq()))
-        last_published[0] = time.monotonic()
-        held[0] = False
-
-    def changed_locked() -> None:
-        """The output changed: publish at once rather than at the next tick, within the pacer's bound."""
-        if pacer.take(time.monotonic()):
-            publish_locked()
-        elif not held[0]:
-            held[0] = True
-            held_back[0] += 1
-            wake.set()
+    # The period counts every Command, whatever sent it: while hands change the demand 30 times a second the
+    # steady tick has nothing to add, and repeating one would only write a duplicate set-point. A fresh header
+    # (next seq, new stamps) for every publication: flightlink refuses a repeated seq.
+    out = ctx.steady(Stream.COMMAND, CommandSource.ARBITER, period_s=1.0 / cfg.rate_hz, max_hz=cfg.max_rate_hz,
+                     burst=BURST, make_message=lambda: core.command(ctx.next_seq()), lock=lock, name="command")
 
     def feed(fn: Any) -> Any:
         def handler(msg: Any) -> None:
             with lock:
                 if fn(msg):
-                    changed_locked()
+                    out.changed()  # the output changed: at once rather than at the next tick, within the cap
 
         return handler
 
@@ -92,46 +71,16 @@ def setup(ctx: ServiceContext) -> None:
     ctx.subscribe(Stream.GESTURE, feed(core.on_gesture))
     ctx.subscribe(Stream.TELEMETRY, feed(core.on_telemetry))
 
-    watched = {*PERCEPTION_SERVICES, FLIGHTLINK}
-    keys = ctx.bus.keys
-
-    def on_alive(sample: zenoh.Sample) -> None:
-        kind, service = keys.parse(str(sample.key_expr))
-        if kind != "alive" or service not in watched:
-            return
+    def on_alive(service: str, alive: bool) -> None:
         with lock:
-            if core.service_alive(service, sample.kind == zenoh.SampleKind.PUT):
-                changed_locked()
+            if core.service_alive(service, alive):
+                out.changed()
 
-    alive_sub = ctx.bus.session.liveliness().declare_subscriber(keys.all_alive, on_alive, history=True)
-    ctx.on_stop(alive_sub.undeclare)
-
-    def steady() -> None:
-        # The steady rate counts every Command, whatever sent it: while hands change the demand 30 times a
-        # second the tick has nothing to add, and repeating one would only write a duplicate set-point. So it
-        # fires a full period after the latest Command; the gap between two never exceeds the period. A change
-        # the pacer held back goes out here as soon as it has a token.
-        while not ctx.stop.is_set():
-            with lock:
-                now = time.monotonic()
-                if now >= last_published[0] + period or (held[0] and pacer.take(now)):
-                    try:
-                        publish_locked()
-                    except Exception as e:  # a steady stream matters more than one failed put
-                        ctx.counters.error(ctx.log, "command", e)
-                        last_published[0] = now
-                        held[0] = False
-                due = last_published[0] + period
-                if held[0]:
-                    due = min(due, pacer.next_at(now))
-            wake.wait(max(0.0, due - time.monotonic()))
-            wake.clear()
-
-    ctx.thread(steady, "command")
+    ctx.watch_alive([*PERCEPTION, Service.FLIGHTLINK], on_alive)
 
     def details() -> dict[str, Any]:
         with lock:
-            return {**core.status(), "held_back": held_back[0]}
+            return {**core.status(), "held_back": out.held_back}
 
     ctx.status_details(details)
 

@@ -14,10 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
+from common.keys import Service
 from common.messages import Array, ColorFormat, Frame, Intrinsics, new_header
 
-STAGE = "capture"
+STAGE = Service.CAPTURE
 DEFAULT_SIZE = (848, 480)  # the RealSense D435 colour mode the project is built around
+DEFAULT_HFOV_DEG = 69.0  # the D435 colour stream's horizontal field of view
 DEFAULT_FPS = 30.0
 
 
@@ -162,7 +164,7 @@ def gap_drops(prev_t: float | None, t: float, period: float) -> int:
 
 
 def resolve_intrinsics(width: int, height: int, fx: float = 0.0, fy: float = 0.0, cx: float = -1.0, cy: float = -1.0,
-                       hfov_deg: float = 69.0) -> Intrinsics:
+                       hfov_deg: float = DEFAULT_HFOV_DEG) -> Intrinsics:
     """Intrinsics from explicit values (fx > 0; fy defaults to fx, the centre to the image centre) or a field of view."""
     if fx > 0:
         return Intrinsics(width=width, height=height, fx=fx, fy=fy if fy > 0 else fx,

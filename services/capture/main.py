@@ -11,10 +11,11 @@ import cv2
 
 from common.bus import BusConfig, Publisher
 from common.config import ConfigError, load, option
-from common.keys import Stream
+from common.keys import Service, Stream
 from common.messages import Intrinsics
 from common.service import ServiceContext, StartupError, run_service
 from services.capture.core import (
+    DEFAULT_HFOV_DEG,
     DEFAULT_SIZE,
     SOURCE_SYNTAX,
     Pacer,
@@ -49,7 +50,8 @@ class CaptureConfig:
     fy: float = option(0.0, "vertical focal length in pixels; 0 = fx")
     cx: float = option(-1.0, "principal point x in pixels; negative = image centre")
     cy: float = option(-1.0, "principal point y in pixels; negative = image centre")
-    hfov_deg: float = option(69.0, "horizontal field of view for sources without intrinsics (D435 colour: 69)")
+    hfov_deg: float = option(DEFAULT_HFOV_DEG, "horizontal field of view for sources without intrinsics (D435 "
+                                               "colour: 69)")
     wait_subscriber_s: float = option(10.0, "a recording (video, bag, images) waits up to this long for its first "
                                             "subscriber, so it is not played into the void; 0 = no wait")
 
@@ -199,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = load(CaptureConfig, argv, "omnirace capture",
                "Publish camera frames (RealSense, webcam, video, RealSense bag, image folder or synthetic) on the "
                "bus, latest-only.")
-    return run_service("capture", cfg, cfg.bus, setup)
+    return run_service(Service.CAPTURE, cfg, cfg.bus, setup)
 
 
 __all__ = ["CaptureConfig", "StartupError", "main", "setup"]

@@ -15,15 +15,15 @@ from dataclasses import dataclass
 
 from common.autopilot import DEFAULT_MAX_ALTITUDE, DEFAULT_MAX_RADIUS
 from common.messages import Setpoint
-from services.flightlink.core import (
+from services.flightlink.setpoints import (
     ControlOutput,
     Limits,
-    VehicleState,
     body_to_ned,
     clamp,
     clamp_setpoint,
     ned_to_body,
 )
+from services.flightlink.vehicle import VehicleState
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,7 @@
-"""`omnirace flightlink`: Command in from the bus, MAVLink out to ArduPilot, Telemetry back on the bus."""
+"""`omnirace flightlink`: Command in from the bus, MAVLink out to ArduPilot, Telemetry back on the bus.
+
+The shell: configuration, threads and I/O. Every decision is `services.flightlink.controller.Controller`'s.
+"""
 
 from __future__ import annotations
 
@@ -6,35 +9,30 @@ import math
 import queue
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass
 from typing import Any
-
-import zenoh
 
 from common.autopilot import DEFAULT_MAX_ALTITUDE, DEFAULT_MAX_RADIUS, signing_key, signing_key_file
 from common.bus import BusConfig
 from common.config import ConfigError, load, option
 from common.credentials import CredentialsError
-from common.keys import Stream
+from common.keys import Service, Stream
 from common.mavlink import parse_endpoint
-from common.messages import (
-    Action,
-    Command,
-    CommandSource,
-    LinkState,
-    Outcome,
-    Telemetry,
-    new_header,
-    new_session_id,
-)
+from common.messages import Command, CommandSource
 from common.service import ServiceContext, StartupError, run_service
-from services.flightlink import core, envelope, safety
-from services.flightlink.core import GUIDED, HOLDING_MODES, LAND, LOITER, PILOT_MODES, ControlOutput, Silence
+from services.flightlink import envelope, safety
+from services.flightlink.controller import Controller, Queue, Settings
+from services.flightlink.gate import published_at
 from services.flightlink.mavlink_io import GcsRequest, MavlinkAutopilot
-
-OUTCOMES_KEPT = 8
-PARAMS_WAIT_S = 3.0  # the longest an ARM waits for the parameters read at connect (two tries take about 1 s)
+from services.flightlink.procedures import TAKEOFF_HEIGHT
+from services.flightlink.setpoints import (
+    MAX_ANGLE_DEG,
+    MAX_CLIMB,
+    MAX_SPEED,
+    MAX_YAW_RATE,
+    ControlOutput,
+    Limits,
+)
 
 
 @dataclass(frozen=True)
@@ -46,14 +44,14 @@ class FlightlinkConfig:
                                                             "(RC override in LOITER) or attitude (GUIDED attitude)")
     source_system: int = option(255, "our MAVLink system id (ArduPilot's MAV_GCS_SYSID; RC override needs it)")
     target_system: int = option(0, "the autopilot's system id; 0 = the first autopilot heard")
-    max_speed: float = option(3.0, "horizontal speed limit, m/s")
-    max_climb: float = option(1.0, "vertical speed limit, m/s")
-    max_yaw_rate: float = option(1.0, "yaw-rate limit, rad/s")
-    max_angle_deg: float = option(20.0, "lean limit of the attitude output, degrees")
+    max_speed: float = option(MAX_SPEED, "horizontal speed limit, m/s")
+    max_climb: float = option(MAX_CLIMB, "vertical speed limit, m/s")
+    max_yaw_rate: float = option(MAX_YAW_RATE, "yaw-rate limit, rad/s")
+    max_angle_deg: float = option(MAX_ANGLE_DEG, "lean limit of the attitude output, degrees")
     max_altitude: float = option(DEFAULT_MAX_ALTITUDE, "ceiling above home, m: no climb (nor take-off) above it, "
                                                        "a descent back to it from above")
     max_radius: float = option(DEFAULT_MAX_RADIUS, "how far from home (where it armed) it may fly, m; 0 = no limit")
-    takeoff_height: float = option(1.5, "take-off height when a Command gives none, m")
+    takeoff_height: float = option(TAKEOFF_HEIGHT, "take-off height when a Command gives none, m")
     hover_after: float = option(0.3, "seconds without a Command before an explicit hover (zero set-point)")
     land_after: float = option(5.0, "seconds without a Command, while flying, before LAND")
     console_hold: float = option(3.0, "seconds a console command keeps priority over the arbiter after its last message")
@@ -117,23 +115,27 @@ class FlightlinkConfig:
             raise ConfigError(f"--max-setpoint-hz {self.max_setpoint_hz} must be at least --setpoint-hz {self.setpoint_hz}")
 
     @property
-    def limits(self) -> core.Limits:
-        return core.Limits(horizontal=self.max_speed, vertical=self.max_climb, yaw_rate=self.max_yaw_rate,
-                           angle=math.radians(self.max_angle_deg), max_height=self.max_altitude)
+    def limits(self) -> Limits:
+        return Limits(horizontal=self.max_speed, vertical=self.max_climb, yaw_rate=self.max_yaw_rate,
+                      angle=math.radians(self.max_angle_deg), max_height=self.max_altitude)
+
+    def settings(self) -> Settings:
+        return Settings(control=self.control, limits=self.limits,
+                        envelope=envelope.for_output(self.control, self.max_altitude, self.max_radius),
+                        hover_after_s=self.hover_after, land_after_s=self.land_after, console_hold_s=self.console_hold,
+                        max_command_age_s=self.max_command_age, future_skew_s=self.bus.max_clock_skew,
+                        setpoint_hz=self.setpoint_hz, max_setpoint_hz=self.max_setpoint_hz,
+                        takeoff_height=self.takeoff_height, source_system=self.source_system, link=self.link,
+                        allow_no_gcs_failsafe=self.allow_no_gcs_failsafe)
 
 
 class Flightlink:
-    """The shell's state: the gate, the autopilot connection, the action worker and what we publish."""
+    """The autopilot connection, the controller, and the threads that drive it."""
 
     def __init__(self, ctx: ServiceContext, cfg: FlightlinkConfig):
         self.ctx = ctx
         self.cfg = cfg
-        self.envelope = envelope.for_output(cfg.control, cfg.max_altitude, cfg.max_radius)
         self.log = ctx.log
-        self.gate = core.Gate(cfg.hover_after, cfg.land_after, cfg.console_hold, cfg.limits,
-                              max_age_s=cfg.max_command_age, future_skew_s=cfg.bus.max_clock_skew,
-                              start=time.monotonic())
-        self.actions_cfg = core.ActionConfig(default_height=cfg.takeoff_height)
         try:
             key = signing_key(cfg.signing_key)
         except CredentialsError as e:
@@ -144,84 +146,27 @@ class Flightlink:
                                    link_timeout_s=cfg.link_timeout, signing_key=key,
                                    forward=cfg.gcs_forward, watch_params=safety.SAFETY_PARAMS,
                                    on_gcs_request=self.on_gcs_request if cfg.gcs_commands else None)
-        # the ground station's requests as Commands of our own: one session, rising seq, one id per request
-        self.gcs_session = new_session_id()
-        self.gcs_seq = 0
-        self.lock = threading.Lock()  # gate, authority, cap
-        self.authority = core.Authority()
-        # the action procedures' view of the autopilot: what they ask for is not taken for an interruption
-        self.actions_ap = core.Requesting(self.ap, self.authority, time.monotonic, self.lock)
-        self.cap = core.RateCap(cfg.max_setpoint_hz)
         self.wake = threading.Event()  # a demand waits for the rate cap's next slot
-        self.refusals = core.BurstLog()
-        self.outcomes: deque[Outcome] = deque(maxlen=OUTCOMES_KEPT)
-        self.jobs: queue.Queue[Command] = queue.Queue()
-        self.urgent_jobs: queue.Queue[Command] = queue.Queue()
-        self.busy = ""  # the action being run
-        self.taking_off = False
-        self.rc_active = False
-        self.last_write = 0.0
-        self.last_attempt = 0.0
-        self.pending_published: float | None = None
-        self.latency = core.Stats()
-        self.setpoint_rate = core.RateMeter()
+        self.ctl = Controller(cfg.settings(), self.ap, clock=time.monotonic, wall=time.time, log=self.log,
+                              next_seq=ctx.next_seq, wake=self.wake.set)
+        self.jobs: dict[Queue, queue.Queue[Command]] = {q: queue.Queue() for q in Queue}
         self.telemetry_pub = ctx.publisher(Stream.TELEMETRY)
 
-    # --- commands
     def on_command(self, cmd: Command) -> None:
-        now, wall = time.monotonic(), time.time()
-        if cmd.source is CommandSource.GROUND_STATION and cmd.session != self.gcs_session:
-            # only flightlink makes these, from its forwarded ground station: one on the bus is an impostor
-            if self.refusals.note("ground_station", now) is not None:
-                self.log.warning("Command claiming the ground_station source dropped: only flightlink makes those")
-            return
-        with self.lock:
-            decision = self.gate.on_command(cmd, now, wall)
-        if decision.refused is not None:
-            self.log_refusal(cmd, decision.refused, now, wall)
-            return
-        if decision.ignored:
-            self.add_outcome(core.new_outcome(cmd, False, decision.ignored))
-            self.log.info("%s from %s: %s", cmd.action.value, cmd.source.value, decision.ignored)
-        if decision.execute is not None:
-            self.log.info("%s #%d from %s", cmd.action.value, cmd.command_id, cmd.source.value)
-            self.queue_for(decision.execute).put(decision.execute)
-        self.output(now, published=core.published_at(cmd))
+        admitted = self.ctl.on_command(cmd)
+        if admitted.outcome:
+            self.publish_telemetry()
+        if admitted.run is not None:
+            self.jobs[admitted.queue].put(admitted.run)
+        if admitted.write:
+            self.ctl.output(published=published_at(cmd))
 
     def on_gcs_request(self, req: GcsRequest) -> None:
-        """A ground station's request, through the gate like any Command. It carries no consent (epoch 0): the
-        operator's processes alone give that, so it may land or disarm on the ground, not arm, take off or
-        switch to a flying mode."""
-        self.gcs_seq += 1
-        cmd = Command(header=new_header("flightlink", self.gcs_seq), source=CommandSource.GROUND_STATION,
-                      session=self.gcs_session, action=req.action, command_id=self.gcs_seq, mode=req.mode,
-                      height=req.height, note=f"ground station {req.what}")
-        self.on_command(cmd)
+        self.on_command(self.ctl.ground_station_command(req.action, req.mode, req.height, req.what))
 
-    def log_refusal(self, cmd: Command, why: core.Refusal, now: float, wall: float) -> None:
-        unlogged = self.refusals.note(why.value, now)
-        if unlogged is None:
-            return
-        more = f" ({unlogged} more since the last such line)" if unlogged else ""
-        self.log.warning("Command dropped (%s) from %s session %x seq %d, published %.3f s ago%s", why.value,
-                         cmd.source.value, cmd.session, cmd.header.seq, wall - core.published_at(cmd), more)
-
-    def on_source_gone(self, source: CommandSource) -> None:
-        with self.lock:
-            followed = self.gate.source_gone(source)
-        if followed:
-            self.log.warning("%s is gone (liveliness): hovering", source.value)
-            self.output(time.monotonic())
-
-    def add_outcome(self, outcome: Outcome) -> None:
-        with self.lock:
-            self.outcomes.append(outcome)
-        self.publish_telemetry()
-
-    def queue_for(self, cmd: Command) -> queue.Queue[Command]:
-        """An operator's hover or land (and the silence LAND) do not wait behind a running take-off."""
-        urgent = cmd.action in (Action.LAND, Action.HOVER) and (cmd.source is CommandSource.CONSOLE or not cmd.command_id)
-        return self.urgent_jobs if urgent else self.jobs
+    def on_alive(self, service: str, alive: bool) -> None:
+        if not alive:
+            self.ctl.source_gone(CommandSource(service))
 
     def worker(self, jobs: queue.Queue[Command]) -> None:
         while not self.ctx.stop.is_set():
@@ -229,219 +174,36 @@ class Flightlink:
                 cmd = jobs.get(timeout=0.2)
             except queue.Empty:
                 continue
-            self.busy = cmd.action.value
             try:
-                ok, message = self.run_action(cmd)
+                ok, message = self.ctl.run(cmd)
             except Exception as e:
                 ok, message = False, f"{cmd.action.value} failed: {type(e).__name__}: {e}"
                 self.ctx.counters.error(self.log, "action", e)
-            finally:
-                self.busy = ""
             (self.log.info if ok else self.log.warning)("%s #%d: %s", cmd.action.value, cmd.command_id, message)
-            self.add_outcome(core.new_outcome(cmd, ok, message))
-
-    def run_action(self, cmd: Command) -> tuple[bool, str]:
-        ok, msg = self.run_procedure(cmd)
-        if ok and cmd.action is not Action.HOVER:
-            with self.lock:  # the operator acted through us: the vehicle's mode is ours again
-                self.authority.take_back()
-        return ok, msg
-
-    def run_procedure(self, cmd: Command) -> tuple[bool, str]:
-        ap, acfg = self.actions_ap, self.actions_cfg
-        if ap.snapshot().link is not LinkState.CONNECTED:
-            return False, f"{cmd.action.value} refused: no link to the autopilot"
-        with self.lock:  # queued before an interruption: the consent it carries is void
-            epoch, interruption, foreign = self.gate.epoch, self.gate.interruption, self.authority.foreign_mode
-        if core.needs_consent(cmd) and cmd.control_epoch != epoch:
-            return False, f"{cmd.action.value} refused: interrupted: {interruption}; re-enter CONTROL"
-        if cmd.action is Action.ARM:
-            refusal = self.arm_refusal()
-            if refusal:
-                return False, refusal
-            return core.arm(ap, acfg)
-        if cmd.action is Action.DISARM:
-            return core.disarm(ap, acfg)
-        if cmd.action is Action.LAND:
-            return core.land(ap, acfg)
-        if cmd.action is Action.SET_MODE:
-            return core.set_mode(ap, acfg, cmd.mode)
-        if cmd.action is Action.TAKEOFF:
-            self.taking_off = True
-            try:
-                ok, msg = core.takeoff(ap, acfg, cmd.height, self.cfg.limits)
-            finally:
-                self.taking_off = False
-            if ok and self.cfg.control is ControlOutput.RC:
-                # let the climb finish in GUIDED, then centred sticks with throttle 1500 first, or the copter
-                # sinks on entering LOITER
-                ap.wait_until(lambda s: abs(s.velocity_ned[2]) < 0.1, 3.0)
-                ap.send_rc(1500, 1500, 1500, 1500)
-                self.rc_active = True
-                ok2, msg2 = core.set_mode(ap, acfg, LOITER)
-                return ok2, f"{msg}, {msg2}" if ok2 else f"{msg}, but {msg2}"
-            return ok, msg
-        if cmd.action is Action.HOVER:
-            s = ap.snapshot()
-            if not s.airborne:
-                return True, "hover: on the ground, nothing to hold"
-            if foreign:
-                return False, f"hover: not switching back from {s.mode}, set by another, who has the vehicle"
-            want = LOITER if self.cfg.control is ControlOutput.RC else GUIDED
-            if s.mode not in HOLDING_MODES | {GUIDED}:
-                if want == LOITER:
-                    ap.send_rc(1500, 1500, 1500, 1500)
-                ok, msg = core.set_mode(ap, acfg, want)
-                if not ok:
-                    return False, f"hover refused: {msg}"
-            self.output(time.monotonic())
-            return True, f"hovering in {ap.snapshot().mode}"
-        return False, f"{cmd.action.value}: not an action flightlink knows"
-
-    def arm_refusal(self) -> str:
-        """Why the vehicle must not be armed: it would not land by itself if flightlink died ("" = it would)."""
-        if self.ap.snapshot().armed:
-            return ""
-        self.ap.params_ready.wait(PARAMS_WAIT_S)  # an ARM right after connect waits for the connect's read
-        return safety.arm_refusal(self.ap.watched_params(), self.cfg.source_system, self.cfg.link,
-                                  self.cfg.allow_no_gcs_failsafe)
-
-    # --- set-points
-    def output(self, now: float, published: float | None = None) -> None:
-        """Write the current set-point to the autopilot (on each Command, and at least at setpoint_hz), at most
-        at max_setpoint_hz: a demand that comes sooner goes out at the cap's next slot, from the set-point thread."""
-        s = self.ap.snapshot()
-        if s.link is not LinkState.CONNECTED or not s.armed:
-            return
-        with self.lock:
-            if not self.cap.take(now):
-                self.pending_published = published or self.pending_published
-                self.wake.set()
-                return
-            sp = self.gate.setpoint(now)
-            foreign = self.authority.foreign_mode
-        if foreign:  # another has the vehicle (RC pilot, ground station, failsafe): no set-point fights it
-            if self.rc_active:
-                self.ap.release_rc()
-                self.rc_active = False
-            return
-        sp = envelope.shape(sp, s, self.envelope, self.cfg.limits)
-        control = self.cfg.control
-        sent = False
-        if control is ControlOutput.RC:
-            if s.mode in PILOT_MODES:
-                sent = self.ap.send_rc(*core.setpoint_to_rc(sp))
-                self.rc_active = True
-            elif s.mode == GUIDED and s.airborne and not self.taking_off:
-                sent = self.ap.send_rc(1500, 1500, 1500, 1500)
-                self.rc_active = True
-            elif self.rc_active:
-                self.ap.release_rc()  # leaving the pilot modes (LAND, RTL): give the sticks back
-                self.rc_active = False
-        elif s.mode == GUIDED and s.airborne and not self.taking_off:
-            if control is ControlOutput.VELOCITY:
-                sent = self.ap.send_velocity(sp.forward, sp.right, sp.down, sp.yaw_rate)
-            else:
-                att = core.setpoint_to_attitude(sp, s.attitude[2], self.cfg.limits, s.velocity_ned)
-                sent = self.ap.send_attitude(att.quaternion(), att.thrust)
-        if sent:
-            self.last_write = now
-            self.setpoint_rate.tick(now)
-            if published:
-                self.latency.add(time.time() - published)
-
-    def setpoint_loop(self) -> None:
-        now = time.monotonic()
-        s = self.ap.snapshot()
-        if self.check_interruption(s, now):
+            self.ctl.add_outcome(cmd, ok, message)
             self.publish_telemetry()
-        with self.lock:
-            silence = self.gate.check_silence(now, s.airborne, pilot_has_it=bool(self.authority.foreign_mode))
-            following = self.gate.following
-        if silence is Silence.LAND and s.mode != LAND:
-            age = self.gate.last_command_age(now)
-            note = f"no command for {age:.1f} s: landing"
-            self.log.warning(note)
-            self.urgent_jobs.put(Command(header=new_header("flightlink", self.ctx.next_seq()),
-                                         source=following or CommandSource.ARBITER, action=Action.LAND,
-                                         command_id=0, note=note))
-        if self.cap.pending and now >= self.cap.next_at():
-            published, self.pending_published = self.pending_published, None
-            self.output(now, published)
-        elif now >= self.next_keepalive(now):
-            self.last_attempt = now
-            self.output(now)
-
-    def check_interruption(self, s: core.VehicleState, now: float) -> str:
-        """A new control epoch if the vehicle's state shows an interruption flightlink did not cause. Run on
-        every state read that matters (set-points, Telemetry), so that no Telemetry shows a lost link under
-        the old epoch."""
-        with self.lock:
-            why = self.authority.observe(s, now, time.time())
-            if why:
-                self.gate.interrupt(why)
-        if why:
-            self.log.warning("interrupted: %s: set-points hold zero until the operator re-enters CONTROL", why)
-        return why
-
-    def next_keepalive(self, now: float) -> float:
-        """When the loop must write if no Command does: one period after the last write, with some slack
-        while Commands stream (each writes at once), so that a slightly late Command is not doubled."""
-        if self.cap.pending:
-            return self.cap.next_at()
-        period = 1.0 / self.cfg.setpoint_hz
-        streaming = self.gate.last_command_age(now) < 2 * period
-        return max(self.last_write, self.last_attempt) + (1.25 if streaming else 1.0) * period
 
     def setpoint_thread(self) -> None:
-        period = 1.0 / self.cfg.setpoint_hz
         while not self.ctx.stop.is_set():
             try:
-                self.setpoint_loop()
+                tick = self.ctl.tick()
+                if tick.land is not None:
+                    self.jobs[Queue.URGENT].put(tick.land)
+                if tick.interruption:
+                    self.publish_telemetry()
             except Exception as e:
                 self.ctx.counters.error(self.log, "setpoints", e)
-            now = time.monotonic()
-            self.wake.wait(max(0.001, min(period, self.next_keepalive(now) - now)))
+            self.wake.wait(self.ctl.wait_s())
             self.wake.clear()
 
-    # --- telemetry
     def publish_telemetry(self) -> None:
-        now = time.monotonic()
-        s = self.ap.snapshot()
-        self.check_interruption(s, now)
-        with self.lock:
-            outcomes = list(self.outcomes)
-            following = self.gate.following.value if self.gate.following else ""
-            epoch, interruption = self.gate.epoch, self.gate.interruption
-        self.telemetry_pub.put(Telemetry(
-            header=new_header("flightlink", self.ctx.next_seq()), link=s.link, armed=s.armed, mode=s.mode,
-            mode_number=s.mode_number, airborne=s.airborne, has_position=s.has_position,
-            position_ned=list(s.position_ned), velocity_ned=list(s.velocity_ned), attitude=list(s.attitude),
-            battery_voltage=s.battery_voltage, battery_remaining=s.battery_remaining,
-            heartbeat_age=s.heartbeat_age(now), status_text=s.status_text, following=following,
-            outcomes=outcomes, control_epoch=epoch, interruption=interruption))
+        self.telemetry_pub.put(self.ctl.telemetry())
 
     def details(self) -> dict[str, Any]:
-        s = self.ap.snapshot()
-        return {"link": s.link.value, "autopilot_system": s.system_id, "mode": s.mode, "armed": s.armed,
-                "following": self.gate.following.value if self.gate.following else "", "busy": self.busy,
-                "control": self.cfg.control.value, "mavlink": dict(self.ap.counters),
-                "signing": bool(self.ap.signing_key),
-                "control_epoch": self.gate.epoch, "interruption": self.gate.interruption,
-                "foreign_mode": self.authority.foreign_mode,
-                "commands_refused": {k.value: v for k, v in self.gate.refused.items()},
-                **self.safety_details(),
-                "cmd_to_mavlink_ms": self.latency.summary(), "setpoint_interval_ms": self.setpoint_rate.summary()}
-
-    def safety_details(self) -> dict[str, Any]:
-        params = self.ap.watched_params()
-        return {"autopilot_params": params,
-                "gcs_failsafe": safety.describe_failsafe(params, self.cfg.source_system),
-                "fence": safety.describe_fence(params)}
+        return {**self.ctl.details(), "mavlink": dict(self.ap.counters), "signing": bool(self.ap.signing_key)}
 
     def stop(self) -> None:
-        if self.rc_active:
-            self.ap.release_rc()
+        self.ctl.stop()
         self.ap.close()
 
 
@@ -451,17 +213,11 @@ def setup(ctx: ServiceContext) -> None:
     ctx.on_stop(fl.stop)
     fl.ap.start()
     ctx.subscribe(Stream.COMMAND, fl.on_command)
-
-    def on_alive(sample: zenoh.Sample) -> None:
-        if sample.kind == zenoh.SampleKind.DELETE:
-            fl.on_source_gone(CommandSource.ARBITER)
-
     # the arbiter is a service with a liveliness token (a console is a tool without one)
-    alive = ctx.bus.session.liveliness().declare_subscriber(ctx.bus.keys.alive(CommandSource.ARBITER.value), on_alive)
-    ctx.on_stop(alive.undeclare)
+    ctx.watch_alive([Service.ARBITER], fl.on_alive)
     ctx.status_details(fl.details)
-    ctx.thread(lambda: fl.worker(fl.jobs), "actions")
-    ctx.thread(lambda: fl.worker(fl.urgent_jobs), "urgent-actions")
+    ctx.thread(lambda: fl.worker(fl.jobs[Queue.ACTIONS]), "actions")
+    ctx.thread(lambda: fl.worker(fl.jobs[Queue.URGENT]), "urgent-actions")
     ctx.every(1.0, fl.ap.send_heartbeat, "gcs-heartbeat")
     ctx.thread(fl.setpoint_thread, "setpoints")
     ctx.on_stop(fl.wake.set)
@@ -476,4 +232,4 @@ def main(argv: list[str] | None = None) -> int:
     cfg = load(FlightlinkConfig, argv, "omnirace flightlink",
                "The MAVLink bridge: executes Command (arm, takeoff, land, hover, set mode, set-points) on an "
                "ArduPilot autopilot and publishes Telemetry with each action's outcome.")
-    return run_service("flightlink", cfg, cfg.bus, setup)
+    return run_service(Service.FLIGHTLINK, cfg, cfg.bus, setup)

@@ -17,32 +17,29 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
-import os
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported, or it speaks MAVLink 1
-
-from pymavlink import mavutil
-
-from common.mavlink import ARM_DISARM_FORCE, signing_secret
+from common.mavlink import ARM_DISARM_FORCE, CopterMode, MavResult, mavutil, signing_secret
 from common.messages import Action, LinkState
-from services.flightlink.core import Ack, BurstLog, Cmd, VehicleState, link_state
 from services.flightlink.envelope import track_home
+from services.flightlink.gate import BurstLog
+from services.flightlink.procedures import Cmd
 from services.flightlink.safety import confirmed
+from services.flightlink.vehicle import VehicleState, link_state
 
+mavutil = mavutil()
 mavlink = mavutil.mavlink
 log = logging.getLogger("omnirace.flightlink.mavlink")
 
-MODE_NUMBERS = {name: num for num, name in mavutil.mode_mapping_acm.items()}
 _CMD = {c: getattr(mavlink, f"MAV_CMD_{c.value}") for c in Cmd}
 _CMD_BY_NUMBER = {v: k for k, v in _CMD.items()}
-_ACK = {getattr(mavlink, f"MAV_RESULT_{a.value}"): a for a in Ack}
+_ACK = {getattr(mavlink, f"MAV_RESULT_{a.value}"): a for a in MavResult}
 _LANDED = {getattr(mavlink, f"MAV_LANDED_STATE_{n}"): n for n in ("ON_GROUND", "IN_AIR", "TAKEOFF", "LANDING")}
-# the streams flightlink asks for (ARCHITECTURE §7: nothing is sent by default)
+# the streams flightlink asks for (ArduPilot sends none by default)
 STREAMS_HZ = {
     mavlink.MAVLINK_MSG_ID_HEARTBEAT: 10.0,  # mode and armed flag; ArduPilot honours this for HEARTBEAT too
     mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 20.0,
@@ -62,6 +59,20 @@ BACKOFF_S = (0.1, 0.25, 0.5, 1.0)
 
 
 SIGNING_LINK_ID = 1  # our signing stream's link id (the autopilot tells streams apart by link, system, component)
+
+
+def mode_name(number: int) -> str:
+    """The mode a heartbeat's custom_mode names; one ArduCopter does not fly shows as its number."""
+    mode = CopterMode.of_number(number)
+    return mode.value if mode is not None else f"MODE_{number}"
+
+
+def mode_number(name: str) -> int | None:
+    """ArduCopter's custom_mode for a mode name, None if it flies no such mode."""
+    try:
+        return CopterMode(name.strip().upper()).number
+    except ValueError:
+        return None
 
 
 def backoff_s(failures: int) -> float:
@@ -106,10 +117,10 @@ def gcs_request(m: Any, autopilot_system: int) -> GcsRequest | None:
     if getattr(m, "target_system", 0) not in (0, autopilot_system):
         return None
     if kind == "SET_MODE":
-        mode = mavutil.mode_mapping_acm.get(m.custom_mode)
+        mode = CopterMode.of_number(m.custom_mode)
         if not m.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED or mode is None:
             return None
-        return GcsRequest(Action.SET_MODE, mode=mode, what=f"SET_MODE {mode}")
+        return GcsRequest(Action.SET_MODE, mode=mode.value, what=f"SET_MODE {mode}")
     if kind != "COMMAND_LONG":
         return None
     cmd = m.command
@@ -123,12 +134,12 @@ def gcs_request(m: Any, autopilot_system: int) -> GcsRequest | None:
     if cmd == mavlink.MAV_CMD_NAV_LAND:
         return GcsRequest(Action.LAND, what="NAV_LAND")
     if cmd == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
-        return GcsRequest(Action.SET_MODE, mode="RTL", what="NAV_RETURN_TO_LAUNCH")
+        return GcsRequest(Action.SET_MODE, mode=CopterMode.RTL.value, what="NAV_RETURN_TO_LAUNCH")
     if cmd == mavlink.MAV_CMD_DO_SET_MODE:
-        mode = mavutil.mode_mapping_acm.get(int(m.param2))
+        mode = CopterMode.of_number(int(m.param2))
         if not int(m.param1) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED or mode is None:
             return None
-        return GcsRequest(Action.SET_MODE, mode=mode, what=f"DO_SET_MODE {mode}")
+        return GcsRequest(Action.SET_MODE, mode=mode.value, what=f"DO_SET_MODE {mode}")
     return None
 
 
@@ -158,7 +169,7 @@ class MavlinkAutopilot:
         self._lock = threading.Lock()  # state
         self._send_lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
-        self._acks: dict[Cmd, tuple[float, Ack]] = {}
+        self._acks: dict[Cmd, tuple[float, MavResult]] = {}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.counters = {"connects": 0, "received": 0, "sent": 0, "ignored_other_system": 0, "bad": 0,
@@ -354,7 +365,7 @@ class MavlinkAutopilot:
                 s.system_id = src
                 s.armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
                 s.mode_number = m.custom_mode
-                s.mode = mavutil.mode_mapping_acm.get(m.custom_mode, f"MODE_{m.custom_mode}")
+                s.mode = mode_name(m.custom_mode)
                 if first:
                     s.connected_at = now
                 s.link = link_state(s, now, self.link_timeout_s)
@@ -484,6 +495,10 @@ class MavlinkAutopilot:
                 break
         return echoed
 
+    def wait_params(self, timeout: float) -> bool:
+        """Wait for the connect's read of the watched parameters (True: done)."""
+        return self.params_ready.wait(timeout)
+
     def watched_params(self) -> dict[str, float | None]:
         """The watched parameters as last heard (None: not answered since this link came up)."""
         with self._lock:
@@ -557,9 +572,9 @@ class MavlinkAutopilot:
         return self.send_command_number(_CMD[cmd], params)
 
     def mode_number(self, name: str) -> int | None:
-        return MODE_NUMBERS.get(name)
+        return mode_number(name)
 
-    def wait_ack(self, cmd: Cmd, sent_at: float, timeout: float) -> Ack | None:
+    def wait_ack(self, cmd: Cmd, sent_at: float, timeout: float) -> MavResult | None:
         deadline = time.monotonic() + timeout
         with self._cond:
             while True:

@@ -13,12 +13,14 @@ from typing import NamedTuple
 
 import numpy as np
 
+from common.keys import Service
 from common.messages import NUM_LANDMARKS, Gesture, GestureLabel, Hand, Handedness
 
 MODEL_DIR = Path(__file__).resolve().parent / "model"
 DEFAULT_WEIGHTS = MODEL_DIR / "weights.npz"
 LABELS: tuple[GestureLabel, ...] = tuple(GestureLabel)  # the eight gestures, then none: the output order
 NUM_FEATURES = 2 * NUM_LANDMARKS
+DEFAULT_THRESHOLD = 0.5  # the service's confidence below which a verdict is none
 
 
 class ModelError(ValueError):
@@ -193,20 +195,13 @@ class Classifier:
         conf = p[np.arange(len(p)), best]
         return [self.labels[b] if c >= threshold else GestureLabel.NONE for b, c in zip(best, conf, strict=True)]
 
-    def _decide(self, p: np.ndarray, threshold: float) -> Prediction:
-        best = int(p.argmax())
-        values = [min(1.0, max(0.0, v)) for v in p.tolist()]
-        conf = values[best]
-        label = self.labels[best] if conf >= threshold else GestureLabel.NONE
-        return Prediction(label, conf, dict(zip(self.labels, values, strict=True)))
-
 
 class GestureCore:
     """Hand -> Gesture, with the confidence threshold below which the verdict is `none`."""
 
-    STAGE = "gesture"
+    STAGE = Service.GESTURE
 
-    def __init__(self, classifier: Classifier, threshold: float = 0.6):
+    def __init__(self, classifier: Classifier, threshold: float = DEFAULT_THRESHOLD):
         if not 0.0 <= threshold <= 1.0:
             raise ValueError(f"threshold {threshold} outside [0, 1]")
         self.classifier = classifier

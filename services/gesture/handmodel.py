@@ -11,7 +11,8 @@ Camera frame: x right, y down, z forward (the optical axis). With roll = pitch =
 in front of the camera, fingers up, palm facing the camera. The pose rotation is
 R = Rz(roll) Rx(pitch) Ry(yaw) R0, with the angles about the camera's own axes: roll turns the hand in the image
 plane (positive: clockwise as seen in the image), pitch tips the fingers away from the camera, yaw turns the palm
-to the image's left. `position` is the palm centre M = (wrist + index MCP + pinky MCP) / 3 (ARCHITECTURE §5).
+to the image's left. `position` is the palm centre M = (wrist + index MCP + pinky MCP) / 3, the origin of handpose's palm frame
+(docs/design.md, Gestures).
 """
 
 from __future__ import annotations

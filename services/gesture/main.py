@@ -5,7 +5,6 @@
 
 from __future__ import annotations
 
-import sys
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,20 +12,19 @@ from typing import Any
 
 from common.bus import BusConfig
 from common.config import ConfigError, load, option
-from common.keys import Stream
+from common.keys import Service, Stream
 from common.messages import Hand
 from common.service import ServiceContext, StartupError, run_service
-from services.gesture.core import DEFAULT_WEIGHTS, Classifier, GestureCore, ModelError
+from services.gesture.core import DEFAULT_THRESHOLD, DEFAULT_WEIGHTS, Classifier, GestureCore, ModelError
 
 
 @dataclass(frozen=True)
 class GestureConfig:
     bus: BusConfig = option(factory=BusConfig)
     gesture_model: Path = option(DEFAULT_WEIGHTS, "gesture classifier weights (.npz)")
-    gesture_threshold: float = option(0.5, "confidence below which the verdict is none")
+    gesture_threshold: float = option(DEFAULT_THRESHOLD, "confidence below which the verdict is none")
 
     def validate(self) -> None:
-        self.bus.validate()
         if not 0.0 <= self.gesture_threshold <= 1.0:
             raise ConfigError(f"--gesture-threshold {self.gesture_threshold}: must be between 0 and 1")
 
@@ -56,17 +54,7 @@ def setup(ctx: ServiceContext) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    if argv and not argv[0].startswith("-"):
-        from services.gesture.tools import TOOLS
-
-        tool = TOOLS.get(argv[0])
-        if tool is None:
-            sys.stderr.write(f"omnirace gesture: unknown tool {argv[0]!r} (expected one of {', '.join(TOOLS)}, "
-                             "or flags to run the service)\n")
-            return 2
-        return tool(argv[1:])
     cfg = load(GestureConfig, argv, "omnirace gesture",
                "The gesture service: Hand -> Gesture (one of eight labels or none, with probabilities).\n"
                "Tools: omnirace gesture synth|train|eval|record|classify --help")
-    return run_service("gesture", cfg, cfg.bus, setup)
+    return run_service(Service.GESTURE, cfg, cfg.bus, setup)

@@ -13,6 +13,7 @@ which runs its CPU graph on one thread on Linux (about 1.8x slower per frame her
 same landmarks on the real videos. Photos (`omnirace hand detect`, `gesture classify/eval`) use Tasks.
 
 Modules: core (pure math and message building), roi (the two-stage pipeline's region geometry, pure), landmarker
-(the only mediapipe import), litert (the LiteRT backend), models (bundle provisioning, `omnirace models`), tools
-(`omnirace hand detect`), bench (`omnirace bench handpose`), main (service).
+(the only mediapipe import), litert (the LiteRT backend), models (bundle provisioning, `omnirace models`; it
+loads a landmarker to check a bundle, so the backends take their missing-model error from errors), tools
+(`omnirace hand detect`), main (service). `omnirace bench handpose` is in `tools/bench/handpose.py`.
 """

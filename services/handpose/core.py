@@ -3,7 +3,7 @@
 No zenoh, cv2 or mediapipe here: everything works on numpy arrays and the typed messages, so the unit tests
 exercise it directly. Frames: the camera frame is x right, y down, z forward (metres); pixels are u right, v down.
 
-Palm frame (ARCHITECTURE §5, corrected): A = wrist, B = index MCP, C = pinky MCP, M = (A + B + C) / 3.
+Palm frame (docs/design.md, Gestures): A = wrist, B = index MCP, C = pinky MCP, M = (A + B + C) / 3.
 X = unit(AM) points from the wrist to the knuckles; Z = unit(AC x AB) is the palm normal, which for a right hand
 points out of the back of the hand; for a left hand Z is negated (the mirror), so that Z is always the back of
 the hand and both hands held the same way give the same rotation. Y = Z x X completes a right-handed frame.
@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.geometry import matrix_to_quaternion, matrix_to_rpy
+from common.keys import Service
 from common.messages import (
     NUM_LANDMARKS,
     Array,
@@ -32,13 +33,15 @@ from common.messages import (
     PalmPose,
 )
 
-STAGE = "handpose"
+STAGE = Service.HANDPOSE
 A_IDX, B_IDX, C_IDX = HandLandmark.WRIST, HandLandmark.INDEX_MCP, HandLandmark.PINKY_MCP
 PALM_IDX = (HandLandmark.WRIST, HandLandmark.THUMB_CMC, HandLandmark.INDEX_MCP, HandLandmark.MIDDLE_MCP,
             HandLandmark.RING_MCP, HandLandmark.PINKY_MCP)
 MIN_SEGMENT_M = 0.005  # palm points closer than this are one point, whatever the noise
 MIN_SIN_ANGLE = math.sin(math.radians(5.0))  # A, B, C within 5 degrees of a line: no plane to speak of
 DEFAULT_PALM_LENGTH_M = 0.095  # wrist to middle-finger MCP of an adult hand; calibrate per operator
+DEFAULT_DEPTH_RADIUS_PX = 2  # a 5x5 window: a landmark's depth survives a hole or an edge pixel under it
+DEFAULT_MIN_CONFIDENCE = 0.5  # MediaPipe's own default for its palm detection, presence and tracking thresholds
 
 
 @dataclass(frozen=True)
@@ -102,7 +105,7 @@ def select_operator(detections: list[HandDetection], choice: OperatorHand) -> Ha
 # Depth and deprojection
 
 
-def window_medians(depth: np.ndarray, px: np.ndarray, radius: int = 2) -> np.ndarray:
+def window_medians(depth: np.ndarray, px: np.ndarray, radius: int = DEFAULT_DEPTH_RADIUS_PX) -> np.ndarray:
     """Per pixel (N, 2): the median of the non-zero depth values in its (2r+1)^2 window; 0 where there are none.
 
     A window is clipped at the image border; a pixel outside the image (or not finite) has no depth. Vectorised:
@@ -129,12 +132,13 @@ def window_medians(depth: np.ndarray, px: np.ndarray, radius: int = 2) -> np.nda
     return np.where(n > 0, (lo + hi) / 2.0, 0.0)
 
 
-def depth_at(depth: np.ndarray, u: float, v: float, radius: int = 2) -> float:
+def depth_at(depth: np.ndarray, u: float, v: float, radius: int = DEFAULT_DEPTH_RADIUS_PX) -> float:
     """Median of the non-zero depth values (depth units) in the window around pixel (u, v); 0 when none."""
     return float(window_medians(depth, np.array([[u, v]]), radius)[0])
 
 
-def landmark_depths(depth: np.ndarray, px: np.ndarray, depth_scale: float, radius: int = 2) -> tuple[np.ndarray, np.ndarray]:
+def landmark_depths(depth: np.ndarray, px: np.ndarray, depth_scale: float,
+                    radius: int = DEFAULT_DEPTH_RADIUS_PX) -> tuple[np.ndarray, np.ndarray]:
     """(z metres (21,), valid (21,)) from an aligned depth image; invalid landmarks have z = 0."""
     z = window_medians(depth, px, radius) * depth_scale
     valid = np.isfinite(z) & (z > 0)
@@ -269,7 +273,7 @@ class Metric:
 
 
 def metric_landmarks(det: HandDetection, intr: Intrinsics | None, depth: np.ndarray | None, depth_scale: float,
-                     palm_length_m: float = DEFAULT_PALM_LENGTH_M, depth_radius: int = 2) -> Metric:
+                     palm_length_m: float = DEFAULT_PALM_LENGTH_M, depth_radius: int = DEFAULT_DEPTH_RADIUS_PX) -> Metric:
     """Metric landmarks from the aligned depth when it covers the palm points, else from the palm size."""
     none = Metric(np.zeros((NUM_LANDMARKS, 3)), np.zeros(NUM_LANDMARKS, dtype=bool), DepthSource.NONE)
     if intr is None:

@@ -15,10 +15,8 @@ import cv2
 import numpy as np
 
 from common.messages import NUM_LANDMARKS, Handedness
-from services.handpose.core import HandDetection
-from services.handpose.models import ModelMissingError, resolve_model_path
-
-__all__ = ["HandDetection", "Landmarker", "ModelMissingError", "resolve_model_path", "MEDIAPIPE_LABEL_TO_HAND"]
+from services.handpose.core import DEFAULT_MIN_CONFIDENCE, HandDetection
+from services.handpose.errors import ModelMissingError
 
 log = logging.getLogger("omnirace.handpose.landmarker")
 
@@ -32,8 +30,10 @@ MEDIAPIPE_LABEL_TO_HAND = {"Right": Handedness.RIGHT, "Left": Handedness.LEFT}
 class Landmarker:
     """A HandLandmarker in VIDEO (tracking, increasing timestamps) or IMAGE mode; close it (or use `with`)."""
 
-    def __init__(self, model_path: Path, *, video: bool, num_hands: int = 1, min_detection_confidence: float = 0.5,
-                 min_presence_confidence: float = 0.5, min_tracking_confidence: float = 0.5):
+    def __init__(self, model_path: Path, *, video: bool, num_hands: int = 1,
+                 min_detection_confidence: float = DEFAULT_MIN_CONFIDENCE,
+                 min_presence_confidence: float = DEFAULT_MIN_CONFIDENCE,
+                 min_tracking_confidence: float = DEFAULT_MIN_CONFIDENCE):
         from mediapipe.tasks.python.core.base_options import BaseOptions
         from mediapipe.tasks.python.vision import HandLandmarker, HandLandmarkerOptions
         from mediapipe.tasks.python.vision.core.vision_task_running_mode import VisionTaskRunningMode

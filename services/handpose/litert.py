@@ -27,8 +27,8 @@ import numpy as np
 
 from common.messages import NUM_LANDMARKS, Handedness
 from services.handpose import roi
-from services.handpose.core import HandDetection
-from services.handpose.models import ModelMissingError
+from services.handpose.core import DEFAULT_MIN_CONFIDENCE, HandDetection
+from services.handpose.errors import ModelMissingError
 
 log = logging.getLogger("omnirace.handpose.litert")
 
@@ -73,8 +73,10 @@ def _native_stderr_logged(logger: logging.Logger) -> Iterator[None]:
 class LiteRTLandmarker:
     """Palm detection + landmark tracking with LiteRT; `detect()` like `Landmarker.detect()`."""
 
-    def __init__(self, model_path: Path, *, video: bool, num_hands: int = 1, min_detection_confidence: float = 0.5,
-                 min_presence_confidence: float = 0.5, min_tracking_confidence: float = 0.5, threads: int = 0):
+    def __init__(self, model_path: Path, *, video: bool, num_hands: int = 1,
+                 min_detection_confidence: float = DEFAULT_MIN_CONFIDENCE,
+                 min_presence_confidence: float = DEFAULT_MIN_CONFIDENCE,
+                 min_tracking_confidence: float = DEFAULT_MIN_CONFIDENCE, threads: int = 0):
         try:
             from ai_edge_litert.interpreter import Interpreter
         except ImportError:

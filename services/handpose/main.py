@@ -14,10 +14,12 @@ import numpy as np
 
 from common.bus import BusConfig, Publisher
 from common.config import ConfigError, load, option
-from common.keys import Stream
+from common.keys import Service, Stream
 from common.messages import MAX_IMAGE_SIDE, ColorFormat, Frame, Hand
 from common.service import ServiceContext, StartupError, run_service
 from services.handpose.core import (
+    DEFAULT_DEPTH_RADIUS_PX,
+    DEFAULT_MIN_CONFIDENCE,
     DEFAULT_PALM_LENGTH_M,
     Backend,
     LandmarkModel,
@@ -47,10 +49,12 @@ class HandposeConfig:
     operator_hand: OperatorHand = option(OperatorHand.MOST_CONFIDENT, "which detected hand is the operator's")
     palm_length_m: float = option(DEFAULT_PALM_LENGTH_M, "the operator's wrist-to-middle-knuckle length in metres, "
                                                          "for the distance estimate without a depth camera")
-    depth_window: int = option(2, "radius in pixels of the depth window whose non-zero median is a landmark's depth")
-    min_detection_confidence: float = option(0.5, "MediaPipe palm detector threshold")
-    min_presence_confidence: float = option(0.5, "MediaPipe hand presence threshold")
-    min_tracking_confidence: float = option(0.5, "MediaPipe tracking threshold (below it the detector runs again)")
+    depth_window: int = option(DEFAULT_DEPTH_RADIUS_PX, "radius in pixels of the depth window whose non-zero "
+                                                        "median is a landmark's depth")
+    min_detection_confidence: float = option(DEFAULT_MIN_CONFIDENCE, "MediaPipe palm detector threshold")
+    min_presence_confidence: float = option(DEFAULT_MIN_CONFIDENCE, "MediaPipe hand presence threshold")
+    min_tracking_confidence: float = option(DEFAULT_MIN_CONFIDENCE, "MediaPipe tracking threshold (below it the "
+                                                                    "detector runs again)")
     video_mode: bool = option(True, "track between frames (MediaPipe VIDEO mode); --no-video-mode detects every frame")
     max_jpeg_pixels: int = option(4096 * 4096, "largest JPEG frame (width x height) decoded; a larger one, or one "
                                                "whose header disagrees with the frame's size, is rejected unread")
@@ -182,4 +186,4 @@ def setup(ctx: ServiceContext) -> None:
 def main(argv: list[str] | None = None) -> int:
     cfg = load(HandposeConfig, argv, "omnirace handpose",
                "Find the operator's hand in each frame (MediaPipe), estimate its 6-DoF palm pose and publish Hand.")
-    return run_service("handpose", cfg, cfg.bus, setup)
+    return run_service(Service.HANDPOSE, cfg, cfg.bus, setup)

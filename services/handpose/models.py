@@ -1,4 +1,4 @@
-"""`omnirace models`: build, cache and locate the `hand_landmarker.task` bundle (ARCHITECTURE §8).
+"""`omnirace models`: build, cache and locate the `hand_landmarker.task` bundle.
 
 mediapipe >= 0.10.30 ships no model files. The mediapipe 0.10.21 wheel on PyPI carries Apache-2.0 palm
 detection and hand landmark models that together make a working bundle; `fetch` downloads that wheel (no
@@ -17,7 +17,8 @@ import tempfile
 import zipfile
 from pathlib import Path
 
-from common.service import StartupError
+from services.handpose.errors import ModelMissingError
+from services.handpose.landmarker import Landmarker
 
 WHEEL_REQUIREMENT = "mediapipe==0.10.21"
 BUNDLE_NAME = "hand_landmarker.task"
@@ -38,10 +39,6 @@ def bundle_members(variant: str = "full") -> dict[str, str]:
 MODEL_DIR_ENV = "OMNIRACE_MODEL_DIR"
 HAND_MODEL_ENV = "OMNIRACE_HAND_MODEL"
 HOW_TO_GET = "run `omnirace models fetch` (downloads it from PyPI once) or pass --hand-model PATH to an official hand_landmarker.task"
-
-
-class ModelMissingError(StartupError):
-    """No hand landmarker bundle where one was looked for; the message says how to get one."""
 
 
 class FetchError(RuntimeError):
@@ -94,8 +91,6 @@ def build_bundle(wheel: Path, out: Path, variant: str = "full") -> Path:
 
 def check_loads(path: Path) -> None:
     """Open (and close) a HandLandmarker on the bundle; raises FetchError if the runtime rejects it."""
-    from services.handpose.landmarker import Landmarker
-
     try:
         with Landmarker(path, video=False):
             pass

@@ -22,7 +22,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.geometry import matrix_to_rpy, rpy_to_matrix
+from common.geometry import matrix_to_rpy, rpy_to_matrix, wrap_angle
+from common.keys import Service
 from common.messages import (
     Array,
     Command,
@@ -39,6 +40,7 @@ from common.messages import (
     new_header,
 )
 from services.arbiter.control import ControlMapping
+from services.capture.core import DEFAULT_HFOV_DEG, DEFAULT_SIZE
 from services.gesture.handmodel import (
     HandPose,
     NoneShape,
@@ -54,11 +56,12 @@ from services.pilot.track import Gate, Track
 
 log = logging.getLogger("omnirace.pilot.core")
 
-STAGE = "pilot"
+STAGE = Service.PILOT
 G = GestureLabel
 REST: Shape = NoneShape.FIST  # what the hand shows between sequences: no gesture at all
 SPEED_LABELS = {1: G.ONE, 2: G.TWO, 3: G.THREE, 4: G.FOUR, 5: G.FIVE}
-DEFAULT_CAMERA = Intrinsics.from_fov(848, 480, 69.0)  # a RealSense D435's colour stream
+# the camera capture assumes when a source has no intrinsics: a RealSense D435's colour stream
+DEFAULT_CAMERA = Intrinsics.from_fov(*DEFAULT_SIZE, DEFAULT_HFOV_DEG)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -99,7 +102,7 @@ def steer(gate: Gate, pos: np.ndarray, yaw: float, params: SteerParams) -> Setpo
     d = aim - p
     dist = float(np.hypot(d[0], d[1]))
     heading = math.atan2(d[1], d[0]) if dist > 1e-6 else yaw
-    err = math.atan2(math.sin(heading - yaw), math.cos(heading - yaw))
+    err = wrap_angle(heading - yaw)
     speed = params.cruise * (1.0 - params.turn_slowdown * min(1.0, abs(err) / (math.pi / 2)))
     speed *= min(1.0, dist / 1.0)
     vn, ve = (speed * d[0] / dist, speed * d[1] / dist) if dist > 1e-6 else (0.0, 0.0)

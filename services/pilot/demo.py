@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import os
-import signal
 import subprocess
 import sys
 import threading
@@ -24,10 +22,11 @@ from typing import IO
 
 import numpy as np
 
-from common.autopilot import sim_args, stored_signing_env
+from common.autopilot import sim_args
 from common.bus import Bus, BusConfig, find_free_port_base, open_session
 from common.keys import Stream
 from common.messages import Command, LinkState, Telemetry
+from common.process import STOP_TIMEOUT_S, ServiceProcess, service_env
 from services.pilot.evaluate import GateCounter, Trajectory, TrajectoryError, from_samples, load_csv
 from services.pilot.race import summary, write_report
 from services.pilot.track import Track, TrackError, builtin_tracks, load_track
@@ -48,9 +47,13 @@ def free_tcp_port() -> int:
 @dataclass
 class Child:
     name: str
-    proc: subprocess.Popen
+    process: ServiceProcess
     log_path: Path
     log: IO[str]
+
+    @property
+    def proc(self) -> subprocess.Popen:
+        return self.process.proc
 
     def tail(self, n: int = 15) -> str:
         self.log.flush()
@@ -60,16 +63,10 @@ class Child:
             return ""
         return "\n".join("    " + line for line in lines[-n:])
 
-    def stop(self, timeout: float = 5.0) -> int | None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+    def stop(self, timeout: float = STOP_TIMEOUT_S) -> int | None:
+        code = self.process.terminate(timeout)
         self.log.close()
-        return self.proc.returncode
+        return code
 
 
 class Pipeline:
@@ -80,17 +77,12 @@ class Pipeline:
         self.logs = logs
         self.children: list[Child] = []
         # the demo's own embedded mesh, whatever the shell's environment points the services at
-        self.env = {k: v for k, v in os.environ.items()
-                    if k not in ("OMNIRACE_CONNECT", "OMNIRACE_LISTEN", "OMNIRACE_ZENOH_CONFIG")}
-        self.env.update({"OMNIRACE_PORT_BASE": str(port_base), "OMNIRACE_VEHICLE": VEHICLE,
-                         "PYTHONUNBUFFERED": "1", **stored_signing_env()})
+        self.env = service_env(BusConfig.of_this_user(vehicle=VEHICLE, port_base=port_base))
 
     def start(self, name: str, *args: str) -> Child:
         path = self.logs / f"{name}.log"
         log = path.open("w")
-        proc = subprocess.Popen([sys.executable, "-m", f"services.{name}", *args], env=self.env, cwd=REPO,
-                                stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
-        child = Child(name, proc, path, log)
+        child = Child(name, ServiceProcess(name, list(args), self.env, cwd=str(REPO), log=log), path, log)
         self.children.append(child)
         return child
 
@@ -192,6 +184,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                    help="fly a real ArduPilot SITL or autopilot at this MAVLink connection (e.g. tcp:127.0.0.1:5760) "
                         "instead of starting the simulator")
     p.add_argument("--out", type=Path, default=Path("report"), help="report folder [report]")
+    p.add_argument("--dashboard", action="store_true",
+                   help="also start the operator's live web page (omnirace dashboard) and print its address")
+    p.add_argument("--dashboard-port", type=int, default=8090, help="the page's port on 127.0.0.1 [8090]")
     p.add_argument("--timeout", type=float, default=170.0, help="give up after this many seconds [%(default)s]")
     p.add_argument("--speed", type=int, default=3, choices=range(1, 6), help="speed coefficient to race at [3]")
     p.add_argument("--cruise", type=float, default=2.5, help="the pilot's speed along the track, m/s [2.5]")
@@ -241,6 +236,9 @@ def main(argv: list[str] | None = None) -> int:
             pipe.start("gesture", *model)
             pipe.start("pilot", "--track", str(Path(track.source).resolve()), "--speed", str(ns.speed), "--cruise",
                        str(ns.cruise), *model)
+            if ns.dashboard:
+                pipe.start("dashboard", "--port", str(ns.dashboard_port))
+                say(f"dashboard: http://127.0.0.1:{ns.dashboard_port}/")
             say(f"started {', '.join(c.name for c in pipe.children)}; the virtual pilot arms, takes off and races")
             deadline = t0 + ns.timeout
             while True:

@@ -13,14 +13,14 @@ from typing import Any
 
 from common.bus import BusConfig
 from common.config import ConfigError, load, option
-from common.keys import Stream
+from common.keys import Service, Stream
 from common.messages import Command, Gesture, GestureLabel, Handedness, Telemetry
 from common.service import ServiceContext, StartupError, run_service
 from services.arbiter.control import ControlMapping
 from services.pilot.core import REST, SPEED_LABELS, HandSynth, Pilot, PilotParams, SteerParams, Step
 from services.pilot.track import TrackError, builtin_tracks, load_track
 
-NAME = "pilot"
+NAME = Service.PILOT
 
 
 @dataclass(frozen=True)
@@ -28,15 +28,13 @@ class PilotConfig:
     bus: BusConfig = option(factory=BusConfig)
     track: str = option("short", f"race track: a shipped one ({', '.join(builtin_tracks())}) or a track TOML file")
     hand_hz: float = option(30.0, "Hand messages per second (the camera's frame rate)")
-    speed: int = option(3, "speed coefficient the pilot asks for (rock -> one..five) before racing")
-    cruise: float = option(2.5, "speed the pilot aims to fly along the track, m/s")
+    speed: int = option(PilotParams.speed, "speed coefficient the pilot asks for (rock -> one..five) before racing")
+    cruise: float = option(SteerParams.cruise, "speed the pilot aims to fly along the track, m/s")
     gesture_model: Path | None = option(None, "gesture classifier weights to practise the gestures against before "
                                               "flying (default: the gesture service's model, if present)")
     control: ControlMapping = option(factory=ControlMapping)  # the arbiter's CONTROL mapping: pass the same flags
 
     def validate(self) -> None:
-        self.bus.validate()
-        self.control.validate()
         if not 10.0 <= self.hand_hz <= 120.0:
             raise ConfigError(f"--hand-hz {self.hand_hz}: must be 10..120 (the arbiter hovers after 150 ms)")
         if self.speed not in SPEED_LABELS:

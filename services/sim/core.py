@@ -27,27 +27,19 @@ from collections import deque
 from dataclasses import dataclass, field
 
 from common.autopilot import ARDUCOPTER_DEFAULTS, FenceAction, FenceType, GcsFailsafe
+from common.geometry import wrap_angle
+from common.mavlink import HOLDING_MODES, PILOT_MODES, CopterMode, MavResult
 
 G = 9.80665
 
 
-class Mode(enum.StrEnum):
-    """The ArduCopter flight modes this simulator flies (names as ArduCopter reports them)."""
-
-    STABILIZE = "STABILIZE"
-    ALT_HOLD = "ALT_HOLD"
-    GUIDED = "GUIDED"
-    LOITER = "LOITER"
-    RTL = "RTL"
-    LAND = "LAND"
-    POSHOLD = "POSHOLD"
-
-
+# The ArduCopter flight modes this simulator flies; any other is refused as ArduCopter refuses a number it does
+# not know ("No such mode N").
+FLOWN_MODES = frozenset({CopterMode.STABILIZE, CopterMode.ALT_HOLD, CopterMode.GUIDED, CopterMode.LOITER,
+                         CopterMode.RTL, CopterMode.LAND, CopterMode.POSHOLD})
 # Modes whose arming needs a position estimate (ArduCopter's "Need Position Estimate" pre-arm failure).
-NEEDS_POSITION = frozenset({Mode.GUIDED, Mode.LOITER, Mode.POSHOLD, Mode.RTL})
-# Modes that fly the pilot's sticks (RC input or RC_CHANNELS_OVERRIDE).
-PILOT_MODES = frozenset({Mode.STABILIZE, Mode.ALT_HOLD, Mode.LOITER, Mode.POSHOLD})
-NOT_ARMABLE = frozenset({Mode.LAND, Mode.RTL})
+NEEDS_POSITION = frozenset({CopterMode.GUIDED, CopterMode.LOITER, CopterMode.POSHOLD, CopterMode.RTL})
+NOT_ARMABLE = frozenset({CopterMode.LAND, CopterMode.RTL})
 
 
 class RtlPhase(enum.StrEnum):
@@ -61,39 +53,29 @@ class RtlPhase(enum.StrEnum):
 
 # What each FS_GCS_ENABLE does here. The simulator flies no AUTO mission, SmartRTL or BRAKE, so the options that
 # start one do what ArduCopter does when it cannot: RTL, or LAND where the option's fallback is a landing.
-GCS_FAILSAFE_MODE: dict[GcsFailsafe, Mode | None] = {
+GCS_FAILSAFE_MODE: dict[GcsFailsafe, CopterMode | None] = {
     GcsFailsafe.DISABLED: None,
-    GcsFailsafe.RTL: Mode.RTL,
-    GcsFailsafe.CONTINUE_MISSION: Mode.RTL,
-    GcsFailsafe.SMARTRTL_OR_RTL: Mode.RTL,
-    GcsFailsafe.SMARTRTL_OR_LAND: Mode.LAND,
-    GcsFailsafe.LAND: Mode.LAND,
-    GcsFailsafe.AUTO_DO_LAND_START_OR_RTL: Mode.RTL,
-    GcsFailsafe.BRAKE_OR_LAND: Mode.LAND,
+    GcsFailsafe.RTL: CopterMode.RTL,
+    GcsFailsafe.CONTINUE_MISSION: CopterMode.RTL,
+    GcsFailsafe.SMARTRTL_OR_RTL: CopterMode.RTL,
+    GcsFailsafe.SMARTRTL_OR_LAND: CopterMode.LAND,
+    GcsFailsafe.LAND: CopterMode.LAND,
+    GcsFailsafe.AUTO_DO_LAND_START_OR_RTL: CopterMode.RTL,
+    GcsFailsafe.BRAKE_OR_LAND: CopterMode.LAND,
 }
 # And each FENCE_ACTION (REPORT_ONLY: the text and FENCE_STATUS, no mode change).
-FENCE_ACTION_MODE: dict[FenceAction, Mode | None] = {
+FENCE_ACTION_MODE: dict[FenceAction, CopterMode | None] = {
     FenceAction.REPORT_ONLY: None,
-    FenceAction.RTL_OR_LAND: Mode.RTL,
-    FenceAction.ALWAYS_LAND: Mode.LAND,
-    FenceAction.SMARTRTL_OR_RTL_OR_LAND: Mode.RTL,
-    FenceAction.BRAKE_OR_LAND: Mode.LAND,
-    FenceAction.SMARTRTL_OR_LAND: Mode.LAND,
+    FenceAction.RTL_OR_LAND: CopterMode.RTL,
+    FenceAction.ALWAYS_LAND: CopterMode.LAND,
+    FenceAction.SMARTRTL_OR_RTL_OR_LAND: CopterMode.RTL,
+    FenceAction.BRAKE_OR_LAND: CopterMode.LAND,
+    FenceAction.SMARTRTL_OR_LAND: CopterMode.LAND,
 }
 FENCE_TEXT = {FenceType.ALT_MAX: "Max Alt fence breached", FenceType.CIRCLE: "Circle fence breached"}
 FS_OPTION_CONTINUE_IF_LANDING = 8  # FS_OPTIONS bit: a failsafe does not interrupt a landing
 FS_OPTION_GCS_CONTINUE_PILOT_CONTROL = 16  # FS_OPTIONS bit: a GCS failsafe leaves the pilot's modes alone
 AVOID_USE_FENCE = 1  # AVOID_ENABLE bit: velocities are slowed to stop inside the fence (GUIDED, here)
-
-
-class Result(enum.StrEnum):
-    """A command's answer, named like MAV_RESULT_* (the link maps the names onto the MAVLink enum)."""
-
-    ACCEPTED = "ACCEPTED"
-    TEMPORARILY_REJECTED = "TEMPORARILY_REJECTED"
-    DENIED = "DENIED"
-    UNSUPPORTED = "UNSUPPORTED"
-    FAILED = "FAILED"
 
 
 class Landed(enum.StrEnum):
@@ -304,10 +286,6 @@ class Lag:
         return self.value
 
 
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
-
-
 def stopping_speed(distance: float, kp: float, accel: float) -> float:
     """The speed towards a point `distance` away (negative: away from it) that stops there: linear close to it,
     bounded by a constant deceleration further out (the shape of ArduPilot's square-root controller)."""
@@ -364,7 +342,7 @@ class Copter:
 
     def __post_init__(self) -> None:
         self.now = self.start
-        self.mode = Mode.STABILIZE
+        self.mode = CopterMode.STABILIZE
         self.armed = False
         self.armed_at = -math.inf
         self.landed = True
@@ -475,36 +453,36 @@ class Copter:
     # ---------------------------------------------------------------------------------------------------
     # commands
 
-    def arm(self, force: bool = False) -> Result:
+    def arm(self, force: bool = False) -> MavResult:
         if self.armed:
-            return Result.ACCEPTED  # ArduCopter accepts arming an armed vehicle, silently
+            return MavResult.ACCEPTED  # ArduCopter accepts arming an armed vehicle, silently
         if not force:
             if self.mode in NOT_ARMABLE:
                 self._say("Arm: Mode not armable", Severity.CRITICAL)
-                return Result.FAILED
+                return MavResult.FAILED
             if self.mode in NEEDS_POSITION and not self.has_position:
                 self._say("Arm: Need Position Estimate", Severity.CRITICAL)
-                return Result.FAILED
+                return MavResult.FAILED
             thr = self.rc_channels()[2]
-            manual = self.mode is Mode.STABILIZE
+            manual = self.mode is CopterMode.STABILIZE
             if (manual and thr > self.params.receiver[2] + 30) or (
                     self.mode in PILOT_MODES and not manual and pilot_climb_rate(thr, self.params) > 0):
                 self._say("Arm: Throttle too high", Severity.CRITICAL)
-                return Result.FAILED
+                return MavResult.FAILED
         self.armed = True
         self.armed_at = self.now
         self.home = (self.pos[0], self.pos[1])
         self._on_ground_since = self.now
         self._say("Arming motors")
-        return Result.ACCEPTED
+        return MavResult.ACCEPTED
 
-    def disarm(self, force: bool = False) -> Result:
+    def disarm(self, force: bool = False) -> MavResult:
         if not self.armed:
-            return Result.ACCEPTED
+            return MavResult.ACCEPTED
         if not self.landed and not force:
-            return Result.FAILED  # in flight without the force magic number: refused, keeps flying
+            return MavResult.FAILED  # in flight without the force magic number: refused, keeps flying
         self._disarm()
-        return Result.ACCEPTED
+        return MavResult.ACCEPTED
 
     def _disarm(self) -> None:
         self.armed = False
@@ -514,54 +492,54 @@ class Copter:
         self._takeoff_at = math.inf
         self._say("Disarming motors")
 
-    def takeoff(self, height: float) -> Result:
-        if self.mode is not Mode.GUIDED or not self.armed or not self.landed or height <= 0:
-            return Result.FAILED
+    def takeoff(self, height: float) -> MavResult:
+        if self.mode is not CopterMode.GUIDED or not self.armed or not self.landed or height <= 0:
+            return MavResult.FAILED
         self.takeoff_height = height
         self._takeoff_at = max(self.now + self.params.takeoff_delay_s, self.armed_at + self.params.spool_up_s)
         self.velocity_target = None
         self.attitude_target = None
         self.landed_state = Landed.TAKEOFF
-        return Result.ACCEPTED
+        return MavResult.ACCEPTED
 
-    def set_mode(self, name: str | None, number: int) -> Result:
-        """`name` is ArduCopter's name for `number`, if any. A mode this simulator does not fly answers like a
-        number ArduCopter does not know: FAILED and "No such mode N"."""
+    def set_mode(self, name: str | None, number: int) -> MavResult:
+        """`name` is ArduCopter's name for `number` (a `CopterMode`), if any. A mode this simulator does not fly
+        answers like a number ArduCopter does not know: FAILED and "No such mode N"."""
         try:
-            mode = Mode(name) if name is not None else None
+            mode = CopterMode(name) if name is not None else None
         except ValueError:
             mode = None
-        if mode is None:
+        if mode is None or mode not in FLOWN_MODES:
             self._say(f"No such mode {number}", Severity.WARNING)
-            return Result.FAILED
+            return MavResult.FAILED
         if mode is self.mode:
-            return Result.ACCEPTED
+            return MavResult.ACCEPTED
         if mode in NEEDS_POSITION and self.armed and not self.has_position:
             self._say("Mode change failed: Need Position Estimate", Severity.WARNING)
-            return Result.FAILED
+            return MavResult.FAILED
         self._enter(mode)
         if self.fence_breached:
             self._manual_recovery()
-        return Result.ACCEPTED
+        return MavResult.ACCEPTED
 
     def _manual_recovery(self) -> None:
         """A mode change while a fence is breached: the pilot or GCS is given time to fly back."""
         self._fence_recovery_until = self.now + self.params.fence_recovery_s
         self._say("Manual recovery started")
 
-    def _enter(self, mode: Mode) -> None:
+    def _enter(self, mode: CopterMode) -> None:
         self.mode = mode
         self.velocity_target = None
         self.attitude_target = None
-        if mode is not Mode.GUIDED:
+        if mode is not CopterMode.GUIDED:
             self.takeoff_height = None
             self._takeoff_at = math.inf
-        if mode is Mode.LAND and not self.landed:
+        if mode is CopterMode.LAND and not self.landed:
             self.landed_state = Landed.LANDING
         self._centred_since = None
         self._land_pause_until = -math.inf
         self.velocity_flown = None
-        if mode is Mode.RTL:
+        if mode is CopterMode.RTL:
             self._start_rtl()
 
     def _start_rtl(self) -> None:
@@ -583,7 +561,7 @@ class Copter:
     def set_velocity(self, north: float, east: float, down: float, yaw_rate: float | None,
                      body: bool = False) -> bool:
         """A GUIDED velocity set-point (body: forward/right rotated by the heading). False if not in GUIDED."""
-        if self.mode is not Mode.GUIDED or not self.armed or self.landed:
+        if self.mode is not CopterMode.GUIDED or not self.armed or self.landed:
             return False
         if body:
             c, s = math.cos(self.yaw), math.sin(self.yaw)
@@ -594,7 +572,7 @@ class Copter:
         return True
 
     def set_attitude(self, roll: float, pitch: float, yaw: float, thrust: float) -> bool:
-        if self.mode is not Mode.GUIDED or not self.armed or self.landed:
+        if self.mode is not CopterMode.GUIDED or not self.armed or self.landed:
             return False
         lim = self.params.angle_max
         self.attitude_target = AttitudeTarget(max(-lim, min(lim, roll)), max(-lim, min(lim, pitch)), yaw,
@@ -646,9 +624,9 @@ class Copter:
                 self._fly_angles(now, dt, rc)
             v_dead, v_tau = (p.pilot_v_dead_s, p.pilot_v_tau_s) if self.mode in PILOT_MODES else (p.v_dead_s, p.v_tau_s)
             v_accel = None
-            if self.mode is Mode.LAND:
+            if self.mode is CopterMode.LAND:
                 v_dead = 0.21
-            elif self.mode is Mode.RTL:
+            elif self.mode is CopterMode.RTL:
                 v_accel = p.wp_accel_z
             self._vd.set(now, vd)
             self.vel[2] = self._vd.update(now, dt, v_dead, v_tau, v_accel)
@@ -659,7 +637,7 @@ class Copter:
             self.acc = [(self.vel[i] - old[i]) / dt for i in range(3)]
             for i in range(3):
                 self.pos[i] += self.vel[i] * dt
-            self.yaw = _wrap(self.yaw + self.yaw_rate * dt)
+            self.yaw = wrap_angle(self.yaw + self.yaw_rate * dt)
         self._ground(now)
         self._automatic(now, rc)
         self._check_gcs_failsafe(now)
@@ -673,7 +651,7 @@ class Copter:
 
     def _horizontal_gains(self, rc: list[int]) -> tuple[float, float, float | None]:
         p = self.params
-        if self.mode in (Mode.LOITER, Mode.POSHOLD):
+        if self.mode in HOLDING_MODES:
             if self._centred_since is None:
                 return p.loiter_dead_s, p.loiter_tau_s, None
             if self.now - self._centred_since < p.loiter_brake_delay_s:
@@ -685,7 +663,7 @@ class Copter:
         """(horizontal velocity target or None for angle flying, down-speed target, yaw-rate target)."""
         p = self.params
         mode = self.mode
-        if mode is Mode.GUIDED:
+        if mode is CopterMode.GUIDED:
             if self.takeoff_height is not None:
                 if now < self._takeoff_at:
                     return (0.0, 0.0), 0.0, 0.0
@@ -707,17 +685,17 @@ class Copter:
                     return None, 0.0, 0.0  # ArduCopter levels and holds the height after GUID_TIMEOUT
                 # thrust is a climb demand around 0.5 (hold); the yaw angle is approached at a bounded rate
                 climb = (at.thrust - 0.5) * 2 * p.pilot_speed_up
-                yaw_rate = max(-p.pilot_yaw_rate_max, min(p.pilot_yaw_rate_max, 2.0 * _wrap(at.yaw - self.yaw)))
+                yaw_rate = max(-p.pilot_yaw_rate_max, min(p.pilot_yaw_rate_max, 2.0 * wrap_angle(at.yaw - self.yaw)))
                 return None, -climb, yaw_rate
             return (0.0, 0.0), 0.0, 0.0
-        if mode is Mode.LAND:
+        if mode is CopterMode.LAND:
             return (0.0, 0.0), (0.0 if now < self._land_pause_until else p.land_speed), 0.0
-        if mode is Mode.RTL:
+        if mode is CopterMode.RTL:
             return self._rtl_demand(now)
         # pilot modes
         climb = pilot_climb_rate(rc[2], p)
         yaw_rate = stick_fraction(rc[3], p.yaw_dz_us) * p.pilot_yaw_rate_max
-        if mode in (Mode.LOITER, Mode.POSHOLD):
+        if mode in HOLDING_MODES:
             fwd = -stick_fraction(rc[1], p.stick_dz_us) * p.loiter_speed_full_stick
             right = stick_fraction(rc[0], p.stick_dz_us) * p.loiter_speed_full_stick
             if fwd == 0.0 and right == 0.0:
@@ -785,14 +763,14 @@ class Copter:
     def _auto_yaw(self, north: float, east: float) -> float:
         if math.hypot(north, east) < 0.3:
             return 0.0
-        err = _wrap(math.atan2(east, north) - self.yaw)
+        err = wrap_angle(math.atan2(east, north) - self.yaw)
         return max(-self.params.auto_yaw_rate_max, min(self.params.auto_yaw_rate_max, 2.0 * err))
 
     def _fly_angles(self, now: float, dt: float, rc: list[int]) -> None:
         """Lean-angle flying (STABILIZE, ALT_HOLD, GUIDED attitude): tilt accelerates, drag slows."""
         p = self.params
         at = self.attitude_target
-        if at is not None and self.mode is Mode.GUIDED:
+        if at is not None and self.mode is CopterMode.GUIDED:
             if now - at.time > p.guid_timeout_s:
                 roll_t, pitch_t = 0.0, 0.0
             else:
@@ -847,7 +825,8 @@ class Copter:
             if self.landed and self.pos[2] < -0.05:
                 self.landed = False
             if not self.landed:
-                landing = self.mode is Mode.LAND or (self.mode is Mode.RTL and self.rtl_phase is RtlPhase.DESCEND)
+                landing = self.mode is CopterMode.LAND or (self.mode is CopterMode.RTL
+                                                           and self.rtl_phase is RtlPhase.DESCEND)
                 self.landed_state = Landed.LANDING if landing else (
                     Landed.TAKEOFF if self.takeoff_height is not None else Landed.IN_AIR)
 
@@ -856,12 +835,12 @@ class Copter:
         p = self.params
         if not self.armed:
             return
-        if (self.mode in (Mode.LAND, Mode.RTL) and self.pos[2] >= 0.0 and self._on_ground_since is not None
+        if (self.mode in (CopterMode.LAND, CopterMode.RTL) and self.pos[2] >= 0.0 and self._on_ground_since is not None
                 and now - self._on_ground_since >= p.land_disarm_s and now - self.armed_at > p.land_disarm_s):
             self._disarm()
             return
         if self.landed and self.takeoff_height is None and self._on_ground_since is not None:
-            thr_low = rc[2] <= p.receiver[2] + 30 if self.mode not in (Mode.LOITER, Mode.POSHOLD, Mode.ALT_HOLD) \
+            thr_low = rc[2] <= p.receiver[2] + 30 if self.mode not in (*HOLDING_MODES, CopterMode.ALT_HOLD) \
                 else pilot_climb_rate(rc[2], p) <= 0
             if (thr_low and p.disarm_delay_s > 0
                     and now - max(self._on_ground_since, self.armed_at) >= p.disarm_delay_s):
@@ -903,14 +882,14 @@ class Copter:
             return
         self._failsafe_mode(GCS_FAILSAFE_MODE[action], pause=True)
 
-    def _failsafe_mode(self, mode: Mode | None, pause: bool) -> None:
+    def _failsafe_mode(self, mode: CopterMode | None, pause: bool) -> None:
         """RTL, or LAND when RTL is impossible (no position); a failsafe LAND may first hold for a few seconds."""
         if mode is None or mode is self.mode:
             return
-        if mode is Mode.RTL and not self.has_position:
-            mode = Mode.LAND
+        if mode is CopterMode.RTL and not self.has_position:
+            mode = CopterMode.LAND
         self._enter(mode)
-        if mode is Mode.LAND and pause:
+        if mode is CopterMode.LAND and pause:
             self._land_pause_until = self.now + self.params.land_pause_s
 
     def _check_fence(self, now: float) -> None:
@@ -946,7 +925,7 @@ class Copter:
         for kind in sorted(new):
             self._say(FENCE_TEXT[kind], Severity.NOTICE)
         action = int(self.param("FENCE_ACTION"))
-        mode = FENCE_ACTION_MODE[FenceAction(action)] if action in FenceAction._value2member_map_ else Mode.RTL
+        mode = FENCE_ACTION_MODE[FenceAction(action)] if action in FenceAction._value2member_map_ else CopterMode.RTL
         if mode is not None:
             self._failsafe_mode(mode, pause=False)
             self._manual_recovery()

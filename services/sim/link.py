@@ -1,9 +1,10 @@
 """The simulated ArduCopter's MAVLink side: transports (TCP server, UDP) and packets <-> `Copter` calls.
 
 Thin on purpose: every decision is in `services.sim.core`; this module only maps MAVLink enums onto the
-core's vocabulary, answers the parameter protocol from the copter's parameters, tells the copter when
-MAV_GCS_SYSID is heard (the GCS failsafe), and schedules the streams a client asked for with
-MAV_CMD_SET_MESSAGE_INTERVAL (plus FENCE_STATUS, unasked, at a breach).
+vocabulary the core shares with flightlink (`common.mavlink`: results, modes and their numbers) and the
+core's own (landed states, severities, parameter types), answers the parameter protocol from the copter's
+parameters, tells the copter when MAV_GCS_SYSID is heard (the GCS failsafe), and schedules the streams a client
+asked for with MAV_CMD_SET_MESSAGE_INTERVAL (plus FENCE_STATUS, unasked, at a breach).
 """
 
 from __future__ import annotations
@@ -11,26 +12,31 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
-import os
 import select
 import socket
 import time
-from collections import deque
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported, or it speaks MAVLink 1
-
-from pymavlink import mavutil
-
 from common.autopilot import FenceType
-from common.mavlink import ARM_DISARM_FORCE, parse_endpoint, signing_secret, signing_timestamp
-from services.sim.core import PARAM_TYPES, Copter, Landed, ParamType, Result, Severity
+from common.mavlink import (
+    ARM_DISARM_FORCE,
+    CopterMode,
+    MavResult,
+    mavutil,
+    parse_endpoint,
+    signing_secret,
+    signing_timestamp,
+)
+from common.stats import RateMeter
+from services.sim.core import PARAM_TYPES, Copter, Landed, ParamType, Severity
 
-mavlink = mavutil.mavlink
+mavlink = mavutil().mavlink
 log = logging.getLogger("omnirace.sim.link")
 
-MODE_NUMBERS = {name: num for num, name in mavutil.mode_mapping_acm.items()}
+DEFAULT_SYSTEM_ID = 1  # ArduPilot's MAV_SYSID default
+DEFAULT_CHANNEL = 1  # a radio's, not the trusted USB port's 0 (see SimEndpoint.channel)
+DEFAULT_HOME = (-35.363261, 149.165230, 584.0)  # SITL's default location: latitude, longitude, altitude (m)
 MAX_DATAGRAM = 65535
 PARAM_INDEX_NONE = 65535  # ArduPilot's param_index in a PARAM_VALUE answering a read by name or a set
 
@@ -188,7 +194,7 @@ class LinkStats:
     ignored_rc_from: int = 0
 
 
-_RESULT = {r: getattr(mavlink, f"MAV_RESULT_{r.value}") for r in Result}
+_RESULT = {r: getattr(mavlink, f"MAV_RESULT_{r.value}") for r in MavResult}
 _LANDED = {s: getattr(mavlink, f"MAV_LANDED_STATE_{s.value}") for s in Landed}
 _SEVERITY = {s: getattr(mavlink, f"MAV_SEVERITY_{s.value}") for s in Severity}
 _PARAM_TYPE = {t: getattr(mavlink, f"MAV_PARAM_TYPE_{t.value}") for t in ParamType}
@@ -223,8 +229,9 @@ class SimEndpoint:
     """One copter behind one transport. `tick(now)` steps the copter and sends what is due. A copter with more
     links (SITL's serial0 and serial1) has one endpoint per link, joined with `join`."""
 
-    def __init__(self, copter: Copter, transport: Transport, *, system_id: int = 1, signing_key: str = "",
-                 channel: int = 1, home: tuple[float, float, float] = (-35.363261, 149.165230, 584.0)):
+    def __init__(self, copter: Copter, transport: Transport, *, system_id: int = DEFAULT_SYSTEM_ID,
+                 signing_key: str = "", channel: int = DEFAULT_CHANNEL,
+                 home: tuple[float, float, float] = DEFAULT_HOME):
         self.copter = copter
         self.transport = transport
         self.system_id = system_id
@@ -237,8 +244,7 @@ class SimEndpoint:
         if signing_key:
             self.start_signing(signing_secret(signing_key), signing_timestamp())
         self.stats = LinkStats()
-        self.setpoint_intervals: deque[tuple[float, float]] = deque(maxlen=4000)
-        self._last_setpoint: float | None = None
+        self.setpoint_rate = RateMeter(window_s=10.0)
         self.boot = time.monotonic()
         self.intervals: dict[int, float] = {}
         self._due: dict[int, float] = {}
@@ -345,23 +351,16 @@ class SimEndpoint:
         return True
 
     def _setpoint_arrived(self) -> None:
-        now = time.monotonic()
-        if self._last_setpoint is not None:
-            self.setpoint_intervals.append((now, now - self._last_setpoint))
-        self._last_setpoint = now
+        self.setpoint_rate.tick()
         self.stats.setpoints += 1
 
-    def setpoint_summary(self, window_s: float = 10.0) -> dict[str, float]:
-        """Intervals between the set-point packets received over the last `window_s` (ms), and their rate."""
-        now = time.monotonic()
-        v = sorted(dt for t, dt in self.setpoint_intervals if now - t <= window_s)
-        if not v:
+    def setpoint_summary(self) -> dict[str, float]:
+        """Intervals between the set-point packets received over the last 10 s (ms), and their rate."""
+        s = self.setpoint_rate.summary()
+        if not s["n"]:
             return {"n": 0}
-        mean = sum(v) / len(v)
-        std = math.sqrt(sum((x - mean) ** 2 for x in v) / len(v))
-        return {"n": len(v), "rate_hz": round(1.0 / mean, 2), "median_ms": round(v[len(v) // 2] * 1000, 2),
-                "p99_ms": round(v[min(len(v) - 1, int(0.99 * len(v)))] * 1000, 2), "max_ms": round(v[-1] * 1000, 2),
-                "std_ms": round(std * 1000, 2)}
+        return {"n": s["n"], "rate_hz": s["rate_hz"], "median_ms": s["median"], "p99_ms": s["p99"],
+                "max_ms": s["max"], "std_ms": s["std"]}
 
     def handle(self, m: Any) -> None:
         kind = m.get_type()
@@ -375,7 +374,7 @@ class SimEndpoint:
         elif kind == "SET_MODE":
             if m.target_system == self.system_id:
                 # legacy message: no COMMAND_ACK, only the status text on failure
-                c.set_mode(mavutil.mode_mapping_acm.get(m.custom_mode), m.custom_mode)
+                c.set_mode(CopterMode.of_number(m.custom_mode), m.custom_mode)
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
             if self._for_me(m):
                 self._setpoint_arrived()
@@ -434,7 +433,7 @@ class SimEndpoint:
     def _command(self, m: Any) -> None:
         c = self.copter
         cmd = m.command
-        result = Result.UNSUPPORTED
+        result = MavResult.UNSUPPORTED
         if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
             force = round(m.param2) == ARM_DISARM_FORCE
             result = c.arm(force) if m.param1 >= 0.5 else c.disarm(force)
@@ -443,26 +442,26 @@ class SimEndpoint:
         elif cmd == mavlink.MAV_CMD_DO_SET_MODE:
             if int(m.param1) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 number = int(m.param2)
-                result = c.set_mode(mavutil.mode_mapping_acm.get(number), number)
+                result = c.set_mode(CopterMode.of_number(number), number)
             else:
-                result = Result.FAILED
+                result = MavResult.FAILED
         elif cmd == mavlink.MAV_CMD_NAV_LAND:
-            result = c.set_mode("LAND", MODE_NUMBERS["LAND"])
+            result = c.set_mode(CopterMode.LAND, CopterMode.LAND.number)
         elif cmd == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
-            result = c.set_mode("RTL", MODE_NUMBERS["RTL"])
+            result = c.set_mode(CopterMode.RTL, CopterMode.RTL.number)
         elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             result = self._set_interval(int(m.param1), m.param2)
         elif cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
-            result = Result.ACCEPTED if self._send_one(int(m.param1)) else Result.FAILED
+            result = MavResult.ACCEPTED if self._send_one(int(m.param1)) else MavResult.FAILED
         elif cmd == mavlink.MAV_CMD_DO_SEND_BANNER:
             self._banner()
-            result = Result.ACCEPTED
+            result = MavResult.ACCEPTED
         self._flush_texts()  # like ArduPilot: the reason first, then the ACK
         self.mav.command_ack_send(cmd, _RESULT[result], 0, 0, m.get_srcSystem(), m.get_srcComponent())
 
-    def _set_interval(self, msg_id: int, interval_us: float) -> Result:
+    def _set_interval(self, msg_id: int, interval_us: float) -> MavResult:
         if msg_id not in self._senders():
-            return Result.FAILED
+            return MavResult.FAILED
         if interval_us < 0:
             self.intervals.pop(msg_id, None)
         elif interval_us == 0:
@@ -473,7 +472,7 @@ class SimEndpoint:
         else:
             self.intervals[msg_id] = interval_us / 1e6
         self._due.pop(msg_id, None)
-        return Result.ACCEPTED
+        return MavResult.ACCEPTED
 
     def _position_target(self, m: Any) -> None:
         mask = m.type_mask
@@ -544,7 +543,7 @@ class SimEndpoint:
             base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
         status = mavlink.MAV_STATE_ACTIVE if c.armed else mavlink.MAV_STATE_STANDBY
         self.mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, base,
-                                MODE_NUMBERS[c.mode.value], status)
+                                c.mode.number, status)
 
     def _sys_status(self) -> None:
         volts, remaining = self.copter.battery()
@@ -581,7 +580,7 @@ class SimEndpoint:
 
     def _position_target_out(self) -> None:
         c = self.copter
-        if c.mode.value != "GUIDED":
+        if c.mode is not CopterMode.GUIDED:
             return  # ArduCopter reports its position target only in GUIDED
         vt = c.velocity_target
         flown = c.velocity_flown  # after avoidance has slowed it near a fence

@@ -15,10 +15,11 @@ from typing import Any
 
 from common.bus import BusConfig
 from common.config import ConfigError, load, option
+from common.keys import Service
 from common.mavlink import parse_endpoint
 from common.service import ServiceContext, StartupError, run_service
 from services.sim.core import PARAM_TYPES, Copter, store_param
-from services.sim.link import SimEndpoint, open_transport
+from services.sim.link import DEFAULT_CHANNEL, DEFAULT_HOME, DEFAULT_SYSTEM_ID, SimEndpoint, open_transport
 
 MAX_CHANNEL = 7  # ArduPilot's MAVLINK_COMM_NUM_BUFFERS - 1 on a board with many serial ports
 TRAJECTORY_COLUMNS = ("time", "t", "north", "east", "down", "vn", "ve", "vd", "yaw", "roll", "pitch", "armed",
@@ -37,19 +38,20 @@ class SimConfig:
                                            "armed, mode), for race metrics")
     trajectory_hz: float = option(20.0, "rows per second written to --trajectory")
     sim_rate_hz: float = option(100.0, "physics steps per second (real time)")
-    system_id: int = option(1, "the simulated autopilot's MAVLink system id")
+    system_id: int = option(DEFAULT_SYSTEM_ID, "the simulated autopilot's MAVLink system id")
     param: tuple[str, ...] = option((), "NAME=VALUE: start with this ArduCopter parameter instead of its default "
                                         "(like a SITL started with a parameter file), e.g. FS_GCS_ENABLE=5")
     signing_key: str = option("", "MAVLink 2 signing key held from the start (64 hex digits or a passphrase), as if "
                                   "set up earlier; otherwise SETUP_SIGNING sets one (`omnirace autopilot signing`)")
-    mavlink_channel: int = option(1, "ArduPilot's MAVLink channel number of the endpoint: once signing is set up, "
+    mavlink_channel: int = option(DEFAULT_CHANNEL, "ArduPilot's MAVLink channel number of the endpoint: once signing is set up, "
                                      "channel 0 (SERIAL0, the USB port; SITL's tcp:5760 is one) still takes unsigned "
                                      "and wrongly signed packets, any other channel (a radio) only correctly signed "
                                      "ones")
     second_mavlink: str = option("", "a second MAVLink endpoint of the same copter, as SITL's tcp:5762 (SERIAL1) is: "
                                      "another ground station's link; same forms as --mavlink; empty = none")
     second_channel: int = option(2, "ArduPilot's channel number of --second-mavlink (see --mavlink-channel)")
-    home: str = option("-35.363261,149.165230,584", "home latitude,longitude,altitude (m) for GLOBAL_POSITION_INT")
+    home: str = option(",".join(map(str, DEFAULT_HOME)), "home latitude,longitude,altitude (m) for "
+                                                         "GLOBAL_POSITION_INT")
 
     def validate(self) -> None:
         try:
@@ -211,4 +213,4 @@ def main(argv: list[str] | None = None) -> int:
     cfg = load(SimConfig, argv, "omnirace sim",
                "A simulated ArduCopter 4.7 (point-mass quadrotor; ArduCopter's modes, ACKs, timeouts, parameters, GCS "
                "failsafe and fences) serving MAVLink 2 like SITL's serial0. Point flightlink at it with --link.")
-    return run_service("sim", cfg, cfg.bus, setup)
+    return run_service(Service.SIM, cfg, cfg.bus, setup)

@@ -9,15 +9,16 @@ Targets (issue 8): growth under 20 MB per service over 10 minutes, no queue grow
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import math
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from services.bench.e2e import (
+from common.config import ConfigError, option
+from tools.bench.e2e import (
     DEFAULT_VIDEO,
     SERVICES,
     PipelineResult,
@@ -28,6 +29,7 @@ from services.bench.e2e import (
     say,
     summary_ms,
 )
+from tools.options import parse
 
 MEMORY_TARGET_MB = 20.0
 
@@ -115,21 +117,25 @@ def report(fig: dict[str, Any]) -> bool:
     return ok_mem and no_queue and all_alive
 
 
+@dataclass(frozen=True)
+class SoakConfig:
+    minutes: float = option(10.0, "measured duration (after a 2 s warm-up)")
+    fps: float = option(30.0, "capture rate")
+    video: Path = option(DEFAULT_VIDEO, "a video with one hand, looped")
+    min_confidence: float = option(0.5, "gesture threshold and grammar min_confidence for the run (see omnirace "
+                                        "bench e2e)")
+    sample_every: float = option(10.0, "seconds between memory samples")
+    json: Path | None = option(None, "also write the figures to this JSON file")
+
+    def validate(self) -> None:
+        if not self.video.is_file():
+            raise ConfigError(f"--video {self.video}: no such file")
+        if self.minutes <= 0 or not 1 <= self.fps <= 120 or self.sample_every <= 0:
+            raise ConfigError("--minutes and --sample-every must be positive, --fps 1..120")
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="omnirace bench soak", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--minutes", type=float, default=10.0, help="measured duration (after a 2 s warm-up)")
-    p.add_argument("--fps", type=float, default=30.0, help="capture rate")
-    p.add_argument("--video", type=Path, default=DEFAULT_VIDEO, help="a video with one hand, looped")
-    p.add_argument("--min-confidence", type=float, default=0.5,
-                   help="gesture threshold and grammar min_confidence for the run (see omnirace bench e2e)")
-    p.add_argument("--sample-every", type=float, default=10.0, help="seconds between memory samples")
-    p.add_argument("--json", type=Path, help="also write the figures to this JSON file")
-    ns = p.parse_args(argv)
-    if not ns.video.is_file():
-        p.exit(2, f"omnirace bench soak: --video {ns.video}: no such file\n")
-    if ns.minutes <= 0 or not 1 <= ns.fps <= 120 or ns.sample_every <= 0:
-        p.exit(2, "omnirace bench soak: --minutes and --sample-every must be positive, --fps 1..120\n")
+    _p, ns = parse(SoakConfig, "bench soak", argv, __doc__, raw_description=True)
     logging.basicConfig(level=logging.WARNING)
     try:
         fig = run(ns.minutes, ns.fps, ns.video, ns.min_confidence, ns.sample_every)

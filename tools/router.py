@@ -6,39 +6,47 @@ same routing core from the eclipse-zenoh package, with the same json5 configurat
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import signal
 import threading
+from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
 
 from common.bus import BusConfig, mesh_auth
-from common.config import ConfigError, from_namespace
+from common.config import ConfigError, from_namespace, option
 from common.service import setup_logging
+from tools.options import parse
 
 log = logging.getLogger("omnirace.router")
+TOOL = "router"
+DEFAULT_LISTEN = ("tcp/0.0.0.0:7447",)
+
+
+@dataclass(frozen=True)
+class RouterConfig:
+    config: Path | None = option(None, "a router json5 configuration (e.g. deploy/zenoh/router.json5); without "
+                                       "one, only holders of this user's mesh secret may connect "
+                                       "(OMNIRACE_SECRET_FILE, OMNIRACE_USER)")
+    listen: tuple[str, ...] = option((), "endpoint(s) to listen on (none = " + ",".join(DEFAULT_LISTEN) + ", or "
+                                         "the configuration's)")
+
+    def validate(self) -> None:
+        if self.config is not None and not self.config.is_file():
+            raise ConfigError(f"{self.config}: no such file")
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="omnirace router", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", type=Path, help="a router json5 configuration (e.g. deploy/zenoh/router.json5); "
-                   "without one, only holders of this user's mesh secret may connect (OMNIRACE_SECRET_FILE, "
-                   "OMNIRACE_USER)")
-    p.add_argument("--listen", action="append", help="endpoint(s) to listen on (default tcp/0.0.0.0:7447)")
-    ns = p.parse_args(argv)
+    p, cfg = parse(RouterConfig, TOOL, argv, __doc__, raw_description=True)
     setup_logging()
-    if ns.config is not None and not ns.config.is_file():
-        p.exit(2, f"omnirace router: {ns.config}: no such file\n")
-    conf = zenoh.Config.from_file(str(ns.config)) if ns.config else zenoh.Config()
+    conf = zenoh.Config.from_file(str(cfg.config)) if cfg.config else zenoh.Config()
     conf.insert_json5("mode", '"router"')
     conf.insert_json5("plugins", "{}")  # REST and storage plugins live in zenohd only
-    if ns.listen or ns.config is None:
-        conf.insert_json5("listen/endpoints", json.dumps(ns.listen or ["tcp/0.0.0.0:7447"]))
-    if ns.config is None:
+    if cfg.listen or cfg.config is None:
+        conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen or DEFAULT_LISTEN)))
+    if cfg.config is None:
         conf.insert_json5("scouting/multicast/enabled", "false")
         # Without a configuration of its own the router admits only this user's processes (their mesh secret).
         try:

@@ -11,19 +11,18 @@ carries that capture time in its header, as received here; both ends use this pr
 
 from __future__ import annotations
 
-import argparse
 import math
-import os
-import statistics
 import subprocess
 import sys
 import threading
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
 from common.bus import Bus, BusConfig, find_free_port_base, open_session
-from common.keys import Stream
+from common.config import ConfigError, option
+from common.keys import Service, Stream
 from common.messages import (
     Array,
     Command,
@@ -35,6 +34,9 @@ from common.messages import (
     Telemetry,
     new_header,
 )
+from common.process import ServiceProcess, service_env
+from common.stats import summary
+from tools.options import parse
 
 G = GestureLabel
 PIXELS = Array.of(np.zeros((21, 2), np.float32))
@@ -53,28 +55,20 @@ def _gesture(seq: int, label: GestureLabel) -> Gesture:
 def _summary(name: str, lat_ms: list[float], sent: int) -> str:
     if not lat_ms:
         return f"{name}: no command received for {sent} inputs"
-    lat_ms = sorted(lat_ms)
-    p99 = lat_ms[min(len(lat_ms) - 1, math.ceil(0.99 * len(lat_ms)) - 1)]
-    return (f"{name}: n={len(lat_ms)}/{sent} median {statistics.median(lat_ms):.2f} ms  p99 {p99:.2f} ms  "
-            f"max {lat_ms[-1]:.2f} ms")
+    s = summary(lat_ms)
+    return f"{name}: n={s['n']}/{sent} median {s['median']:.2f} ms  p99 {s['p99']:.2f} ms  max {s['max']:.2f} ms"
 
 
 def run(frames: int, fps: float, verbose: bool) -> int:
     port_base = find_free_port_base()
     cfg = BusConfig.of_this_user(vehicle="bench", port_base=port_base)
-    env = dict(os.environ, OMNIRACE_PORT_BASE=str(port_base), OMNIRACE_VEHICLE="bench",
-               OMNIRACE_LOG_LEVEL="INFO" if verbose else "WARNING")
-    proc = subprocess.Popen([sys.executable, "-m", "services.arbiter"], env=env,
-                            stdout=None if verbose else subprocess.DEVNULL, stderr=None if verbose else subprocess.DEVNULL)
+    env = service_env(cfg, "INFO" if verbose else "WARNING", signing=False)
+    arbiter = ServiceProcess(Service.ARBITER, [], env, log=sys.stdout if verbose else subprocess.DEVNULL)
     try:
         with open_session(cfg, None) as session:
-            return _drive(session, cfg, frames, fps, proc)
+            return _drive(session, cfg, frames, fps, arbiter.proc)
     finally:
-        proc.terminate()
-        try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        arbiter.terminate()
 
 
 def _drive(session, cfg: BusConfig, frames: int, fps: float, proc: subprocess.Popen) -> int:
@@ -166,16 +160,20 @@ def _drive(session, cfg: BusConfig, frames: int, fps: float, proc: subprocess.Po
     return 0 if hand_ms and gesture_ms else 1
 
 
+@dataclass(frozen=True)
+class ArbiterBenchConfig:
+    frames: int = option(300, "inputs per phase")
+    fps: float = option(30.0, "input rate")
+    verbose: bool = option(False, "show the arbiter's log")
+
+    def validate(self) -> None:
+        if self.frames < 10 or not 1 <= self.fps <= 200:
+            raise ConfigError("--frames must be >= 10 and --fps 1..200")
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="omnirace bench arbiter", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--frames", type=int, default=300, help="inputs per phase (default 300)")
-    p.add_argument("--fps", type=float, default=30.0, help="input rate (default 30)")
-    p.add_argument("--verbose", action="store_true", help="show the arbiter's log")
-    ns = p.parse_args(argv)
-    if ns.frames < 10 or not 1 <= ns.fps <= 200:
-        p.error("--frames must be >= 10 and --fps 1..200")
-    return run(ns.frames, ns.fps, ns.verbose)
+    _p, cfg = parse(ArbiterBenchConfig, "bench arbiter", argv, __doc__, raw_description=True)
+    return run(cfg.frames, cfg.fps, cfg.verbose)
 
 
 

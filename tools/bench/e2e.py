@@ -22,7 +22,6 @@ one round does not decide it. The pooled medians are printed beside it.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import itertools
 import json
@@ -43,10 +42,14 @@ import numpy as np
 
 from common.autopilot import RECOMMENDED_FAILSAFE
 from common.bus import Counters
-from common.keys import Stream
+from common.config import ConfigError, option
+from common.keys import PIPELINE, Service, Stream
 from common.messages import Command, Telemetry
-from services.bench.flying import MavlinkTap, SetpointWrite, arm_and_take_off, enter_control
-from services.bench.rig import BenchMesh, Rig
+from common.process import ServiceStartError
+from common.stats import percentile, summary
+from tools.bench.flying import MavlinkTap, SetpointWrite, arm_and_take_off, enter_control
+from tools.bench.rig import BenchMesh, Rig
+from tools.options import parse
 
 log = logging.getLogger("omnirace.bench.e2e")
 
@@ -75,11 +78,8 @@ ARBITER_ARGS = ("--dead-zone-deg", "0", "--dead-zone-depth-m", "0", "--control-t
 
 def summary_ms(values: list[float]) -> dict[str, float]:
     """n, median, p99, max of seconds, in milliseconds."""
-    v = sorted(values)
-    if not v:
-        return {"n": 0}
-    return {"n": len(v), "median": round(statistics.median(v) * 1000, 2),
-            "p99": round(v[min(len(v) - 1, math.ceil(0.99 * len(v)) - 1)] * 1000, 2), "max": round(v[-1] * 1000, 2)}
+    s = summary(values, 1000.0, 2)
+    return {k: s[k] for k in ("n", "median", "p99", "max") if k in s}
 
 
 def fmt(s: dict[str, float]) -> str:
@@ -125,7 +125,7 @@ class Trace:
 def match_writes(commands: list[Command], writes: list[SetpointWrite], max_wait: float = 0.5) -> list[Trace]:
     """Each frame that set a CONTROL demand, paired with the first write of that demand's values after the
     command that carried it (float32 on the wire)."""
-    from services.flightlink.core import Limits, clamp_setpoint
+    from services.flightlink.setpoints import Limits, clamp_setpoint
 
     by_value: dict[tuple[float, ...], list[SetpointWrite]] = {}
     for w in writes:
@@ -195,7 +195,8 @@ def rss_mb(pid: int) -> float:
     return float("nan")
 
 
-SERVICES = ("capture", "handpose", "gesture", "arbiter", "flightlink", "sim")
+# the processes of the rig, the simulated copter last: the baseline keeps it flying when the others go
+SERVICES: tuple[Service, ...] = (*PIPELINE, Service.SIM)
 
 
 def bench_grammar(folder: Path, min_confidence: float) -> Path:
@@ -227,15 +228,15 @@ def pipeline(frames_dir: Path, fps: float, min_confidence: float = 0.5, say=say)
     try:
         say("starting sim, flightlink, gesture, arbiter, handpose ...")
         rig.start_core()
-        hp = rig.start("handpose", wait=False)
-        mesh.wait_alive("handpose", 60, hp)
+        hp = rig.start(Service.HANDPOSE, wait=False)
+        mesh.wait_alive(Service.HANDPOSE, 60, hp)
         with rig.flying() as (op, watch):
             say("flying into CONTROL with the scripted hand (arm, take off, rock -> thumbs_up) ...")
             arm_and_take_off(op, watch, height=4.0)
             enter_control(op, watch, show_five=False)
             op.paused.set()  # from here on the camera's hand flies
             say(f"capture: {frames_dir} at {fps:g} fps, looping")
-            rig.start("capture", "--source", f"images:{frames_dir}", "--fps", f"{fps:g}", "--loop")
+            rig.start(Service.CAPTURE, "--source", f"images:{frames_dir}", "--fps", f"{fps:g}", "--loop")
             watch.until("the camera's hand flying in CONTROL",
                         lambda t, c: c is not None and c.state == "CONTROL" and "capture" in c.header.stamps
                         and not c.setpoint.is_zero(), 30)
@@ -341,17 +342,17 @@ def baseline(frames_dir: Path, fps: float, seconds: float, tap: MavlinkTap, min_
     stand-in shares the machine in both runs and both figures end at the same point: the bytes reaching the
     autopilot's link. The copter must be flying in GUIDED.
     """
-    os.environ.setdefault("MAVLINK20", "1")
     import cv2
 
     from common.config import load
+    from common.mavlink import CopterMode
     from common.messages import Gesture, GestureLabel, LinkState
     from services.arbiter.control import ControlMapping
     from services.arbiter.core import Arbiter, SafetyRules
     from services.arbiter.grammar import load_grammar
     from services.capture.core import resolve_intrinsics
-    from services.flightlink.core import GUIDED, clamp_setpoint
     from services.flightlink.main import Flightlink, FlightlinkConfig
+    from services.flightlink.setpoints import clamp_setpoint
 
     images = [cv2.imread(str(p)) for p in sorted(frames_dir.glob("*.bmp"))]
     h, w = images[0].shape[:2]
@@ -381,7 +382,7 @@ def baseline(frames_dir: Path, fps: float, seconds: float, tap: MavlinkTap, min_
     loops = [threading.Thread(target=fl.setpoint_thread, name="setpoints", daemon=True)]
     try:
         if not fl.ap.wait_until(lambda s: s.link is LinkState.CONNECTED and s.armed and s.airborne
-                                and s.mode == GUIDED, 15.0):
+                                and s.mode == CopterMode.GUIDED, 15.0):
             s = fl.ap.snapshot()
             raise RuntimeError(f"baseline: the copter is not flying in GUIDED (link {s.link.value}, armed "
                                f"{s.armed}, airborne {s.airborne}, mode {s.mode!r})")
@@ -563,7 +564,7 @@ def report(res: PipelineResult, base: Baseline | None, fps: float, base_load: fl
         f"{frames_traced / res.seconds:.1f} frames/s traced to a set-point on the wire, "
         f"{res.commands / res.seconds:.1f} commands/s")
     say(f"  frames queued: frames captured while one was in flight: max {max(in_flight, default=0)}, "
-        f"p99 {sorted(in_flight)[int(0.99 * (len(in_flight) - 1))] if in_flight else 0}; "
+        f"p99 {percentile(in_flight, 0.99) if in_flight else 0}; "
         f"latency first third {early.get('median', float('nan'))} ms, last third {late.get('median', float('nan'))} "
         "ms (median)")
     say(f"  vehicle at the end: {res.vehicle}")
@@ -583,26 +584,27 @@ def report(res: PipelineResult, base: Baseline | None, fps: float, base_load: fl
             "rss_mb": res.rss_mb, "cpu_share": res.cpu, "vehicle": res.vehicle, "load_pipeline": res.load, "load_baseline": base_load}
 
 
+@dataclass(frozen=True)
+class E2eConfig:
+    video: Path = option(DEFAULT_VIDEO, "a video with one hand")
+    fps: float = option(30.0, "capture rate (the video's frames replayed at it)")
+    seconds: float = option(10.0, "measured time of each round's pipeline and baseline (after a 2 s warm-up each)")
+    rounds: int = option(3, "rounds of pipeline then baseline, each with freshly started services; the ratio is the "
+                            "median of the rounds' (robust to a burst of load from outside hitting one of them)")
+    min_confidence: float = option(0.5, "gesture threshold and grammar min_confidence for the run (the shipped 0.8 "
+                                        "hovers on the videos' hand with the current model)")
+    no_baseline: bool = option(False, "skip the single-process baseline")
+    json: Path | None = option(None, "also write the figures to this JSON file")
+
+    def validate(self) -> None:
+        if not self.video.is_file():
+            raise ConfigError(f"--video {self.video}: no such file")
+        if not 1 <= self.fps <= 120 or self.seconds <= 0 or not 1 <= self.rounds <= 20:
+            raise ConfigError("--fps must be 1..120, --seconds positive and --rounds 1..20")
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="omnirace bench e2e", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--video", type=Path, default=DEFAULT_VIDEO, help="a video with one hand (default: %(default)s)")
-    p.add_argument("--fps", type=float, default=30.0, help="capture rate (the video's frames replayed at it)")
-    p.add_argument("--seconds", type=float, default=10.0,
-                   help="measured time of each round's pipeline and baseline (after a 2 s warm-up each)")
-    p.add_argument("--rounds", type=int, default=3,
-                   help="rounds of pipeline then baseline, each with freshly started services; the ratio is the "
-                        "median of the rounds' (robust to a burst of load from outside hitting one of them)")
-    p.add_argument("--min-confidence", type=float, default=0.5,
-                   help="gesture threshold and grammar min_confidence for the run (the shipped 0.8 hovers on the "
-                        "videos' hand with the current model)")
-    p.add_argument("--no-baseline", action="store_true", help="skip the single-process baseline")
-    p.add_argument("--json", type=Path, help="also write the figures to this JSON file")
-    ns = p.parse_args(argv)
-    if not ns.video.is_file():
-        p.exit(2, f"omnirace bench e2e: --video {ns.video}: no such file\n")
-    if not 1 <= ns.fps <= 120 or ns.seconds <= 0 or not 1 <= ns.rounds <= 20:
-        p.exit(2, "omnirace bench e2e: --fps must be 1..120, --seconds positive and --rounds 1..20\n")
+    _p, ns = parse(E2eConfig, "bench e2e", argv, __doc__, raw_description=True)
     logging.basicConfig(level=logging.WARNING)
     with tempfile.TemporaryDirectory(prefix="omnirace-e2e-") as tmp:
         frames = Path(tmp) / "frames"
@@ -628,7 +630,7 @@ def main(argv: list[str] | None = None) -> int:
                         base = baseline(frames, ns.fps, ns.seconds, rig.tap, ns.min_confidence)
                         base_load = os.getloadavg()[0]
                     parts.append((res, base))
-        except AssertionError as e:
+        except (AssertionError, ServiceStartError) as e:
             sys.stderr.write(f"omnirace bench e2e: the pipeline did not fly: {e}\n")
             return 1
         except RuntimeError as e:  # the baseline's: its copter or arbiter not where the pipeline left them

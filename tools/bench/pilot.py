@@ -6,26 +6,36 @@ model, projection and handpose's palm pose) and of the practice against the gest
 
 from __future__ import annotations
 
-import argparse
 import logging
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from common.config import ConfigError, option
 from common.messages import LinkState, Telemetry, encode, new_header
+from common.stats import summary
 from services.pilot.core import HandSynth, Pilot, Step
 from services.pilot.main import practise
 from services.pilot.track import load_track
+from tools.options import parse
+
+
+@dataclass(frozen=True)
+class PilotBenchConfig:
+    frames: int = option(3000, "frames to time")
+    gesture_model: Path | None = option(None, "gesture weights for the practice timing (none = the gesture "
+                                              "service's default)")
+
+    def validate(self) -> None:
+        if self.frames < 1:
+            raise ConfigError(f"--frames {self.frames} must be at least 1")
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="omnirace bench pilot", description=__doc__)
-    p.add_argument("--frames", type=int, default=3000, help="frames to time [%(default)s]")
-    p.add_argument("--gesture-model", type=Path, default=None, help="gesture weights for the practice timing "
-                                                                     "[the gesture service's default]")
-    ns = p.parse_args(sys.argv[1:] if argv is None else argv)
+    _p, ns = parse(PilotBenchConfig, "bench pilot", argv, __doc__)
     synth = HandSynth()
     pilot = Pilot(load_track("paper"), synth)
     pilot.step_name = Step.RACING
@@ -44,10 +54,10 @@ def main(argv: list[str] | None = None) -> int:
         t2 = time.perf_counter()
         step_s.append(t1 - t0)
         encode_s.append(t2 - t1)
-    st, en = np.array(step_s) * 1e3, np.array(encode_s) * 1e3
-    sys.stdout.write(f"pilot step while racing: median {np.median(st):.3f} ms, p99 {np.percentile(st, 99):.3f} ms "
+    st, en = summary(step_s, 1e3), summary(encode_s, 1e3)
+    sys.stdout.write(f"pilot step while racing: median {st['median']:.3f} ms, p99 {st['p99']:.3f} ms "
                      f"({ns.frames} frames)\n")
-    sys.stdout.write(f"Hand encode: median {np.median(en):.3f} ms, p99 {np.percentile(en, 99):.3f} ms\n")
+    sys.stdout.write(f"Hand encode: median {en['median']:.3f} ms, p99 {en['p99']:.3f} ms\n")
     t0 = time.perf_counter()
     conf = practise(HandSynth(), ns.gesture_model, pilot.mapping, logging.getLogger("omnirace.pilot.bench"))
     if conf:

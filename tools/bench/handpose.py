@@ -10,21 +10,24 @@ machine: <= 10 ms median per tracked frame, <= 2 ms ours.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from common.config import option
 from common.messages import Frame, decode, encode
+from common.stats import percentile
 from services.capture.core import build_frame, resolve_intrinsics
 from services.handpose.core import Backend
 from services.handpose.main import HandposeConfig, HandTracker, open_landmarker
 from services.handpose.models import ModelMissingError, cached_model_path, resolve_model_path
+from tools.options import parse
 
 DEFAULT_VIDEOS = ("samples_hand_landmarker_test_video.mp4", "samples_gesture_recognizer_test_video.mp4")
 
@@ -86,30 +89,32 @@ def run_one(model: Path, frames: list[np.ndarray], fps: float, depth: bool, num_
     ours = tot - mpa
     tr = tot[np.array(tracked, bool)]
     return {"frames": len(frames), "detected": detected, "detector_runs": detector_runs, "fps_sustained": len(frames) / wall,
-            "ms_median": float(np.median(tot)), "ms_p95": float(np.percentile(tot, 95)),
+            "ms_median": float(np.median(tot)), "ms_p95": float(percentile(tot, 0.95)),
             "tracked_frames": int(tr.size), "ms_tracked_median": float(np.median(tr)) if tr.size else float("nan"),
             "ms_mediapipe_median": float(np.median(mpa)), "ms_ours_median": float(np.median(ours)),
-            "ms_ours_p95": float(np.percentile(ours, 95)), "ours_share": float(ours.sum() / tot.sum())}
+            "ms_ours_p95": float(percentile(ours, 0.95)), "ours_share": float(ours.sum() / tot.sum())}
+
+
+@dataclass(frozen=True)
+class HandposeBenchConfig:
+    videos: tuple[Path, ...] = option((), "videos to use (none = the two real test videos)")
+    hand_model: Path | None = option(None, "hand_landmarker.task (none = the cache)")
+    lite_model: Path | None = option(None, "a lite bundle to run as well (none = the cache's "
+                                           "hand_landmarker_lite.task if `omnirace models fetch --lite` made it)")
+    model_backend: tuple[Backend, ...] = option((), "backend(s) to run, as handpose's --model-backend (none = both)",
+                                                choices=[b.value for b in Backend])
+    no_depth: bool = option(False, "skip the runs with a synthetic depth image")
+    size: str = option("848x480", "frame size WxH the videos are resized to")
+    frames: int = option(0, "frames per video (0 = all)")
+    num_hands: int = option(1, "hands MediaPipe looks for")
+    json: bool = option(False, "print JSON instead of a table")
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="omnirace bench handpose", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("videos", nargs="*", type=Path, help="videos to use (default: the two real test videos)")
-    p.add_argument("--hand-model", type=Path, help="hand_landmarker.task (default: the cache)")
-    p.add_argument("--lite-model", type=Path, help="a lite bundle to run as well (default: the cache's "
-                                                   "hand_landmarker_lite.task if `omnirace models fetch --lite` made it)")
-    p.add_argument("--model-backend", choices=[b.value for b in Backend], action="append",
-                   help="backend(s) to run, as handpose's --model-backend (repeatable; default both)")
-    p.add_argument("--no-depth", action="store_true", help="skip the runs with a synthetic depth image")
-    p.add_argument("--size", default="848x480", help="frame size WxH the videos are resized to (default 848x480)")
-    p.add_argument("--frames", type=int, default=0, help="frames per video (default all)")
-    p.add_argument("--num-hands", type=int, default=1, help="hands MediaPipe looks for (default 1)")
-    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["handpose"]:  # `omnirace bench handpose ...` may pass its own word on
         argv = argv[1:]
-    args = p.parse_args(argv)
+    p, args = parse(HandposeBenchConfig, "bench handpose", argv, __doc__, positional=("videos",), raw_description=True)
     try:
         model = resolve_model_path(args.hand_model)
         w, h = (int(v) for v in args.size.lower().split("x"))
@@ -127,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
         why = "is the --hand-model bundle itself" if lite.is_file() else "does not exist"
         print(f"omnirace bench handpose: --lite-model {args.lite_model} {why}", file=sys.stderr)
         return 1
-    backends = [Backend(b) for b in args.model_backend] if args.model_backend else list(Backend)
+    backends = list(args.model_backend) if args.model_backend else list(Backend)
     rows = []
     for v in videos:
         if not v.is_file():

@@ -6,16 +6,20 @@ clear line naming the file and the line, exit code 2.
 
 from __future__ import annotations
 
-import argparse
+import enum
 import json
 import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from common.bus import BusConfig
+from common.config import ConfigError, option
 from common.messages import GestureLabel, Handedness
 from services.gesture.core import DEFAULT_WEIGHTS, LABELS, MODEL_DIR, Classifier, ModelError
 from services.gesture.datasets import (
@@ -27,6 +31,7 @@ from services.gesture.datasets import (
     read_omnirace_csv,
     write_omnirace_rows,
 )
+from tools.options import parse
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".webp"}
 COMMAND_GESTURES = (GestureLabel.OKAY, GestureLabel.ROCK, GestureLabel.THUMBS_UP)  # start or confirm commands
@@ -44,31 +49,18 @@ def err(line: str) -> None:
     sys.stderr.write(line + "\n")
 
 
-def _model_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", type=Path, default=DEFAULT_WEIGHTS, help=f"gesture weights (.npz) [default {DEFAULT_WEIGHTS}]")
+MODEL_HELP = "gesture weights (.npz)"
+HAND_MODEL_HELP = "MediaPipe hand_landmarker.task (none = $OMNIRACE_HAND_MODEL or the `omnirace models fetch` cache)"
+MIN_DETECTION_HELP = "MediaPipe hand detection and presence confidence for photos, 0..1"
 
 
-def _hand_model_arg(p: argparse.ArgumentParser, photos: bool = False) -> None:
-    p.add_argument("--hand-model", type=Path, default=None,
-                   help="MediaPipe hand_landmarker.task [default $OMNIRACE_HAND_MODEL or the `omnirace models fetch` cache]")
-    if photos:
-        p.add_argument("--min-detection", type=_unit_interval, default=PHOTO_MIN_CONFIDENCE,
-                       help="MediaPipe hand detection and presence confidence for photos, 0..1 "
-                            f"[default {PHOTO_MIN_CONFIDENCE}]")
-
-
-def _unit_interval(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+def _check_unit(flag: str, v: float) -> None:
     if not 0.0 <= v <= 1.0:
-        raise argparse.ArgumentTypeError(f"{v} outside 0..1")
-    return v
+        raise ConfigError(f"{flag} {v} outside 0..1")
 
 
-def _guard(fn: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
-    def run(ns: argparse.Namespace) -> int:
+def _guard(fn: Callable[[Any], int]) -> Callable[[Any], int]:
+    def run(ns: Any) -> int:
         try:
             return fn(ns)
         except (DataError, ModelError) as e:
@@ -84,18 +76,22 @@ def _guard(fn: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namesp
 # synth
 
 
+@dataclass(frozen=True)
+class SynthConfig:
+    out: Path = option(help="output folder")
+    n: int = option(9000, "about how many hands in all")
+    seed: int = option(0, "random seed")
+    no_noise: bool = option(False, "exact projections, no landmark noise")
+
+    def validate(self) -> None:
+        if self.n < 1:
+            raise ConfigError("--n must be at least 1")
+
+
 def synth(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="omnirace gesture synth",
-                                description="Write synthetic hands (parametric 3-D hand model, posed, projected, with "
-                                            "MediaPipe-like noise) as omnirace-csv: DIR/gesture_<label>.csv, "
-                                            "21 cells '[x y]' in pixels per row, left hands mirrored to right.")
-    p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--n", type=int, default=9000, help="about how many hands in all [default 9000]")
-    p.add_argument("--seed", type=int, default=0, help="random seed [default 0]")
-    p.add_argument("--no-noise", action="store_true", help="exact projections, no landmark noise")
-    ns = p.parse_args(argv)
-    if ns.n < 1:
-        p.error("--n must be at least 1")
+    _p, ns = parse(SynthConfig, "gesture synth", argv, "Write synthetic hands (parametric 3-D hand model, posed, "
+                   "projected, with MediaPipe-like noise) as omnirace-csv: DIR/gesture_<label>.csv, 21 cells '[x y]' "
+                   "in pixels per row, left hands mirrored to right.")
     from services.gesture import handmodel
 
     data = handmodel.synthesize_dataset(ns.n, np.random.default_rng(ns.seed), noise=not ns.no_noise)
@@ -119,33 +115,34 @@ def synth(argv: list[str]) -> int:
 # train
 
 
+@dataclass(frozen=True)
+class GestureTrainConfig:
+    n: int = option(120_000, "synthetic hands to generate")
+    extra: tuple[Path, ...] = option((), "folders of recorded omnirace-csv rows to add, e.g. from `gesture record`")
+    epochs: int = option(40, "training epochs")
+    hidden: tuple[int, ...] = option((128, 64), "hidden layer sizes")
+    seed: int = option(0, "random seed")
+    out: Path = option(MODEL_DIR, "output folder")
+    eval_keypoints: Path | None = option(None, "after training, measure on this keypoint-csv file/folder (never "
+                                               "trained on) for the model card")
+    eval_images: Path | None = option(None, "after training, measure photo -> MediaPipe -> classifier on this "
+                                            "folder of label folders")
+    hand_model: Path | None = option(None, HAND_MODEL_HELP)
+    min_detection: float = option(PHOTO_MIN_CONFIDENCE, MIN_DETECTION_HELP)
+
+    def validate(self) -> None:
+        if self.n < 1000 or self.epochs < 1 or not self.hidden:
+            raise ConfigError("--n >= 1000, --epochs >= 1 and at least one hidden layer")
+        _check_unit("--min-detection", self.min_detection)
+
+
 def train(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="omnirace gesture train",
-                                description="Train the gesture MLP on synthetic hands (and your own recorded rows), "
-                                            "then save weights, training curves, confusion matrix and model card.")
-    p.add_argument("--n", type=int, default=120_000, help="synthetic hands to generate [default 120000]")
-    p.add_argument("--extra", type=Path, action="append", default=[],
-                   help="a folder of recorded omnirace-csv rows to add (repeatable), e.g. from `gesture record`")
-    p.add_argument("--epochs", type=int, default=40, help="[default 40]")
-    p.add_argument("--hidden", default="128,64", help="hidden layer sizes [default 128,64]")
-    p.add_argument("--seed", type=int, default=0, help="[default 0]")
-    p.add_argument("--out", type=Path, default=MODEL_DIR, help=f"output folder [default {MODEL_DIR}]")
-    p.add_argument("--eval-keypoints", type=Path, default=None,
-                   help="after training, measure on this keypoint-csv file/folder (never trained on) for the model card")
-    p.add_argument("--eval-images", type=Path, default=None,
-                   help="after training, measure photo -> MediaPipe -> classifier on this folder of label folders")
-    _hand_model_arg(p, photos=True)
-    ns = p.parse_args(argv)
-    try:
-        hidden = tuple(int(v) for v in ns.hidden.split(",") if v.strip())
-    except ValueError:
-        p.error(f"--hidden {ns.hidden!r}: comma-separated integers")
-    if ns.n < 1000 or ns.epochs < 1 or not hidden:
-        p.error("--n >= 1000, --epochs >= 1 and at least one hidden layer")
-    return _guard(lambda _ns: _train(ns, hidden))(ns)
+    _p, ns = parse(GestureTrainConfig, "gesture train", argv, "Train the gesture MLP on synthetic hands (and your own "
+                   "recorded rows), then save weights, training curves, confusion matrix and model card.")
+    return _guard(lambda _ns: _train(ns, ns.hidden))(ns)
 
 
-def _train(ns: argparse.Namespace, hidden: tuple[int, ...]) -> int:
+def _train(ns: GestureTrainConfig, hidden: tuple[int, ...]) -> int:
     from services.gesture.train import TrainConfig, save_artefacts
     from services.gesture.train import train as run_training
 
@@ -294,7 +291,8 @@ class ImageReport(Report):
 
 def _landmarker(hand_model: Path | None, min_detection: float = 0.5):
     try:
-        from services.handpose.landmarker import Landmarker, resolve_model_path
+        from services.handpose.landmarker import Landmarker
+        from services.handpose.models import resolve_model_path
     except ImportError as e:  # the vision extra is not installed
         raise DataError(f"photos need MediaPipe and OpenCV (pip install omnirace[vision]): {e}") from None
     try:
@@ -315,35 +313,46 @@ def _detect_image(lm, path: Path):
     return dets[0] if dets else None
 
 
+class DataFormat(enum.StrEnum):
+    OMNIRACE_CSV = "omnirace-csv"
+    KEYPOINT_CSV = "keypoint-csv"
+    IMAGES = "images"
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    data: Path = option(help="the data (file or folder, see formats)")
+    format: DataFormat = option(help="the data's format")
+    labels: str | None = option(None, "keypoint-csv class names to labels, 'Open=five,Pointer=one,OK=okay,Close=none' "
+                                      "(none = that) or a file of Name=label lines")
+    threshold: float = option(0.0, "confidence below which a hand is none")
+    model: Path = option(DEFAULT_WEIGHTS, MODEL_HELP)
+    hand_model: Path | None = option(None, HAND_MODEL_HELP)
+    min_detection: float = option(PHOTO_MIN_CONFIDENCE, MIN_DETECTION_HELP)
+
+    def validate(self) -> None:
+        _check_unit("--min-detection", self.min_detection)
+
+
 def eval_(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="omnirace gesture eval",
-                                description="Measure the gesture model on data it never trained on: per-class accuracy, "
-                                            "confusion matrix, and the overall accuracy as the last line.\n"
-                                            "Formats: omnirace-csv (folder of gesture_<label>.csv, 21 cells '[x y]' "
-                                            "pixels per row); keypoint-csv (class id + 42 wrist-relative values, a "
-                                            "<name>_labels.csv beside it; a file or a folder of *_keypoint.csv); "
-                                            "images (folder of label folders: photo -> MediaPipe -> classifier).",
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--data", type=Path, required=True, help="the data (file or folder, see formats)")
-    p.add_argument("--format", required=True, choices=["omnirace-csv", "keypoint-csv", "images"])
-    p.add_argument("--labels", default=None,
-                   help="keypoint-csv class names to labels, 'Open=five,Pointer=one,OK=okay,Close=none' "
-                        "(the default) or a file of Name=label lines")
-    p.add_argument("--threshold", type=float, default=0.0, help="confidence below which a hand is none [default 0]")
-    _model_arg(p)
-    _hand_model_arg(p, photos=True)
-    ns = p.parse_args(argv)
+    _p, ns = parse(EvalConfig, "gesture eval", argv,
+                   "Measure the gesture model on data it never trained on: per-class accuracy, confusion matrix, "
+                   "and the overall accuracy as the last line.\n"
+                   "Formats: omnirace-csv (folder of gesture_<label>.csv, 21 cells '[x y]' pixels per row); "
+                   "keypoint-csv (class id + 42 wrist-relative values, a <name>_labels.csv beside it; a file or a "
+                   "folder of *_keypoint.csv); images (folder of label folders: photo -> MediaPipe -> classifier).",
+                   raw_description=True)
     return _guard(_eval)(ns)
 
 
-def _eval(ns: argparse.Namespace) -> int:
+def _eval(ns: EvalConfig) -> int:
     clf = Classifier.load(ns.model)
-    if ns.format == "keypoint-csv":
+    if ns.format is DataFormat.KEYPOINT_CSV:
         def per_file(name: str, rep: Report) -> None:
             out(f"{name}: {rep.accuracy * 100:.2f} % of {rep.total}")
 
         rep: Report = evaluate_keypoints(clf, ns.data, parse_label_map(ns.labels), ns.threshold, per_file)
-    elif ns.format == "omnirace-csv":
+    elif ns.format is DataFormat.OMNIRACE_CSV:
         rep = evaluate_omnirace(clf, ns.data, ns.threshold)
     else:
         rep = evaluate_images(clf, ns.data, ns.hand_model, ns.threshold, detail=out, min_detection=ns.min_detection)
@@ -361,19 +370,27 @@ def _eval(ns: argparse.Namespace) -> int:
 # classify
 
 
+@dataclass(frozen=True)
+class ClassifyConfig:
+    images: tuple[Path, ...] = option((), "image files")
+    threshold: float = option(0.5, "confidence below which a hand is none")
+    model: Path = option(DEFAULT_WEIGHTS, MODEL_HELP)
+    hand_model: Path | None = option(None, HAND_MODEL_HELP)
+    min_detection: float = option(PHOTO_MIN_CONFIDENCE, MIN_DETECTION_HELP)
+
+    def validate(self) -> None:
+        if not self.images:
+            raise ConfigError("IMAGES: at least one image file")
+        _check_unit("--min-detection", self.min_detection)
+
+
 def classify(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="omnirace gesture classify",
-                                description="Photo -> MediaPipe -> gesture classifier: one JSON object per image "
-                                            "(label, confidence, handedness, probabilities).")
-    p.add_argument("images", nargs="+", type=Path, help="image files")
-    p.add_argument("--threshold", type=float, default=0.5, help="confidence below which a hand is none [default 0.5]")
-    _model_arg(p)
-    _hand_model_arg(p, photos=True)
-    ns = p.parse_args(argv)
+    _p, ns = parse(ClassifyConfig, "gesture classify", argv, "Photo -> MediaPipe -> gesture classifier: one JSON "
+                   "object per image (label, confidence, handedness, probabilities).", positional=("images",))
     return _guard(_classify)(ns)
 
 
-def _classify(ns: argparse.Namespace) -> int:
+def _classify(ns: ClassifyConfig) -> int:
     clf = Classifier.load(ns.model)
     code = 0
     with _landmarker(ns.hand_model, ns.min_detection) as lm:
@@ -400,31 +417,34 @@ def _classify(ns: argparse.Namespace) -> int:
 # record
 
 
+@dataclass(frozen=True)
+class GestureRecordConfig:
+    bus: BusConfig  # the live stream's mesh
+    label: GestureLabel = option(help="the gesture you show")
+    out: Path = option(Path("gesture_data"), "output folder")
+    video: Path | None = option(None, "read a video file instead of the live stream")
+    images: Path | None = option(None, "read every image of a folder instead of the live stream")
+    count: int = option(200, "stop after this many rows")
+    every: int = option(1, "keep every Nth hand (consecutive frames are alike)")
+    min_score: float = option(0.5, "skip hands MediaPipe is less sure of")
+    timeout: float = option(0.0, "live stream: stop after this many seconds (0 = never)")
+    hand_model: Path | None = option(None, HAND_MODEL_HELP)
+
+    def validate(self) -> None:
+        if self.count < 1 or self.every < 1:
+            raise ConfigError("--count and --every must be at least 1")
+        if self.video is not None and self.images is not None:
+            raise ConfigError("--video and --images: one source at a time")
+
+
 def record(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="omnirace gesture record",
-                                description="Record your own rows for one gesture, from the live `hand` stream, a video "
-                                            "or a folder of images, into OUT/gesture_<label>.csv (omnirace-csv, left "
-                                            "hands mirrored to right); retrain with `gesture train --extra OUT`.")
-    p.add_argument("--label", required=True, choices=[g.value for g in GestureLabel], help="the gesture you show")
-    p.add_argument("--out", type=Path, default=Path("gesture_data"), help="output folder [default ./gesture_data]")
-    src = p.add_mutually_exclusive_group()
-    src.add_argument("--video", type=Path, help="read a video file instead of the live stream")
-    src.add_argument("--images", type=Path, help="read every image of a folder instead of the live stream")
-    p.add_argument("--count", type=int, default=200, help="stop after this many rows [default 200]")
-    p.add_argument("--every", type=int, default=1, help="keep every Nth hand (consecutive frames are alike) [default 1]")
-    p.add_argument("--min-score", type=float, default=0.5, help="skip hands MediaPipe is less sure of [default 0.5]")
-    p.add_argument("--timeout", type=float, default=0.0, help="live stream: stop after this many seconds (0 = never)")
-    p.add_argument("--vehicle", default="drone1", help="live stream: vehicle id [default drone1]")
-    p.add_argument("--port-base", type=int, default=None, help="live stream: embedded mesh port base")
-    p.add_argument("--connect", action="append", default=[], help="live stream: router endpoint, e.g. tcp/HOST:7447")
-    _hand_model_arg(p)
-    ns = p.parse_args(argv)
-    if ns.count < 1 or ns.every < 1:
-        p.error("--count and --every must be at least 1")
+    _p, ns = parse(GestureRecordConfig, "gesture record", argv, "Record your own rows for one gesture, from the live "
+                   "`hand` stream, a video or a folder of images, into OUT/gesture_<label>.csv (omnirace-csv, left "
+                   "hands mirrored to right); retrain with `gesture train --extra OUT`.")
     return _guard(_record)(ns)
 
 
-def _record(ns: argparse.Namespace) -> int:
+def _record(ns: GestureRecordConfig) -> int:
     label = GestureLabel(ns.label)
     kept = 0
     seen = 0
@@ -454,7 +474,7 @@ def _record(ns: argparse.Namespace) -> int:
     return 0
 
 
-def _frames(ns: argparse.Namespace) -> Iterator[np.ndarray]:
+def _frames(ns: GestureRecordConfig) -> Iterator[np.ndarray]:
     import cv2
 
     if ns.images is not None:
@@ -481,14 +501,11 @@ def _frames(ns: argparse.Namespace) -> Iterator[np.ndarray]:
         cap.release()
 
 
-def _record_live(ns: argparse.Namespace, take: Callable[[np.ndarray, Handedness, float], bool]) -> None:
-    from common.bus import Bus, BusConfig, tool_session
+def _record_live(ns: GestureRecordConfig, take: Callable[[np.ndarray, Handedness, float], bool]) -> None:
+    from common.bus import Bus, tool_session
     from common.keys import Stream
 
-    kwargs = {"vehicle": ns.vehicle, "connect": tuple(ns.connect)}
-    if ns.port_base is not None:
-        kwargs["port_base"] = ns.port_base
-    cfg = BusConfig.of_this_user(**kwargs)
+    cfg = ns.bus
     done = threading.Event()
 
     def on_hand(hand) -> None:
@@ -522,3 +539,13 @@ TOOLS: dict[str, Callable[[list[str]], int]] = {
     "classify": classify,
 }
 
+
+
+def main(argv: list[str]) -> int:
+    """`omnirace gesture TOOL ...`."""
+    tool = TOOLS.get(argv[0]) if argv else None
+    if tool is None:
+        sys.stderr.write(f"omnirace gesture: unknown tool {argv[0] if argv else ''!r} (expected one of "
+                         f"{', '.join(TOOLS)}, or flags to run the service)\n")
+        return 2
+    return tool(argv[1:])

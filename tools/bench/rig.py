@@ -18,9 +18,10 @@ import zenoh
 
 from common.autopilot import sim_args
 from common.bus import MESH_SIZE, Bus, BusConfig
+from common.keys import Service
 from common.messages import ServiceStatus, decode
 from common.process import LocalMesh, wait_alive
-from services.bench.flying import MavlinkTap, Operator, Watch, free_port, practised_synth
+from tools.bench.flying import MavlinkTap, Operator, Watch, free_port, practised_synth
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -78,13 +79,13 @@ class Rig:
 
     def start_core(self) -> None:
         """sim, flightlink (through the tap), gesture and arbiter; returns once all are alive."""
-        sim = self.start("sim", "--mavlink", f"tcp:127.0.0.1:{self.sim_port}", "--position-estimate-s", "0",
+        sim = self.start(Service.SIM, "--mavlink", f"tcp:127.0.0.1:{self.sim_port}", "--position-estimate-s", "0",
                          *self.sim_args, wait=False)
-        others = [self.start("gesture", *self.gesture_args, wait=False),
-                  self.start("arbiter", *self.arbiter_args, wait=False)]
-        self.mesh.wait_alive("sim", 30, sim)
+        others = [self.start(Service.GESTURE, *self.gesture_args, wait=False),
+                  self.start(Service.ARBITER, *self.arbiter_args, wait=False)]
+        self.mesh.wait_alive(Service.SIM, 30, sim)
         self.tap = MavlinkTap(self.sim_port)
-        fl = self.start("flightlink", "--link", self.tap.link, *self.flightlink_args, wait=False)
+        fl = self.start(Service.FLIGHTLINK, "--link", self.tap.link, *self.flightlink_args, wait=False)
         for p in [*others, fl]:
             self.mesh.wait_alive(p.name, 30, p)
 

@@ -6,16 +6,18 @@ from the hand model; the median over repeated runs is the figure (a shared machi
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from common.config import ConfigError, option
 from common.messages import Handedness
 from services.gesture.core import DEFAULT_WEIGHTS, Classifier, ModelError, features
+from tools.options import parse
 
 
 def _per_call_us(fn, hands: np.ndarray, sides: list[Handedness], calls: int) -> tuple[float, float]:
@@ -28,16 +30,20 @@ def _per_call_us(fn, hands: np.ndarray, sides: list[Handedness], calls: int) -> 
     return (time.perf_counter() - t) / calls * 1e6, (time.thread_time() - c) / calls * 1e6
 
 
+@dataclass(frozen=True)
+class GestureBenchConfig:
+    model: Path = option(DEFAULT_WEIGHTS, "gesture weights")
+    calls: int = option(5000, "calls per run")
+    runs: int = option(15, "runs; the median is reported")
+
+    def validate(self) -> None:
+        if self.calls < 1 or self.runs < 1:
+            raise ConfigError("--calls and --runs must be at least 1")
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="omnirace bench gesture",
-                                description="Time the numpy gesture classifier on one hand per call (the service's "
-                                            "case) and print the median microseconds per hand.")
-    p.add_argument("--model", type=Path, default=DEFAULT_WEIGHTS, help=f"gesture weights [default {DEFAULT_WEIGHTS}]")
-    p.add_argument("--calls", type=int, default=5000, help="calls per run [default 5000]")
-    p.add_argument("--runs", type=int, default=15, help="runs; the median is reported [default 15]")
-    ns = p.parse_args(argv)
-    if ns.calls < 1 or ns.runs < 1:
-        p.error("--calls and --runs must be at least 1")
+    _p, ns = parse(GestureBenchConfig, "bench gesture", argv, "Time the numpy gesture classifier on one hand per "
+                   "call (the service's case) and print the median microseconds per hand.")
     try:
         clf = Classifier.load(ns.model)
     except ModelError as e:

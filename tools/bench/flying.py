@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import os
 import select
 import socket
 import struct
@@ -22,9 +21,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported
-
-from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # MAVLink 2 by name: MAVLINK20 is mavutil's only
 
 from common.bus import Bus, find_free_port_base
 from common.keys import Stream

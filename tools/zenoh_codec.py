@@ -1,4 +1,4 @@
-"""The `msgpack` decoder for the `zenoh` command of the PyPI package zenoh-cli.
+"""`msgpack`: the decoder OmniRace gives the `zenoh` command of the PyPI package zenoh-cli.
 
 Registered in the entry-point group `zenoh_cli.codecs.decoders`, so that
 `zenoh subscribe -k 'omnirace/**' --decoder msgpack` prints each OmniRace message as one JSON line.

@@ -9,46 +9,46 @@ off, then publishes set-point Commands at the arbiter's rate for a while and rep
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import os
 import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 
-from common.autopilot import sim_args, stored_signing_env
+from common.autopilot import sim_args
 from common.bus import Bus, BusConfig, find_free_port_base, open_session, wait_for_peers
-from common.cli import query_status
+from common.config import ConfigError, option
+from common.keys import Service
 from common.messages import (
     Action,
     CommandSource,
     LinkState,
     Setpoint,
 )
+from common.process import ServiceProcess, service_env
 from services.flightlink.console import Console, out
+from tools.options import parse
+from tools.status import query_status
 
 
 @contextlib.contextmanager
-def _processes(args: argparse.Namespace, env: dict[str, str], mavlink_port: int) -> Iterator[list[subprocess.Popen]]:
+def _processes(args: FlightlinkBenchConfig, env: dict[str, str], mavlink_port: int) -> Iterator[list[ServiceProcess]]:
     link = f"tcp:127.0.0.1:{mavlink_port}"
     procs = [
-        subprocess.Popen([sys.executable, "-m", "services.sim", "--mavlink", link, "--position-estimate-s", "0",
-                          *sim_args()],
-                         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL),
-        subprocess.Popen([sys.executable, "-m", "services.flightlink", "--link", link, "--control", args.control,
-                          "--land-after", "30"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL),
+        ServiceProcess(Service.SIM, ["--mavlink", link, "--position-estimate-s", "0", *sim_args()], env,
+                       log=subprocess.DEVNULL),
+        ServiceProcess(Service.FLIGHTLINK, ["--link", link, "--control", args.control, "--land-after", "30"], env,
+                       log=subprocess.DEVNULL),
     ]
     try:
         yield procs
     finally:
         for p in procs:
-            p.terminate()
+            p.proc.terminate()
         for p in procs:
-            try:
-                p.wait(5)
-            except subprocess.TimeoutExpired:
-                p.kill()
+            p.terminate()
 
 
 def _do(console: Console, action: Action, command_id: int, **fields: object) -> None:
@@ -66,13 +66,12 @@ def _details(session, cfg: BusConfig, service: str) -> dict:
     return status.details
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args: FlightlinkBenchConfig) -> int:
     port_base = find_free_port_base()
     mavlink_port = find_free_port_base(1)
     vehicle = f"bench{os.getpid()}"
     cfg = BusConfig.of_this_user(vehicle=vehicle, port_base=port_base)
-    env = dict(os.environ, OMNIRACE_PORT_BASE=str(port_base), OMNIRACE_VEHICLE=vehicle, OMNIRACE_LOG_LEVEL="WARNING",
-               **stored_signing_env())
+    env = service_env(cfg, "WARNING")
     with _processes(args, env, mavlink_port), open_session(cfg, None) as session:
         wait_for_peers(session, 10.0)
         # the arbiter's source, as the pipeline would send it (a console would keep priority for seconds)
@@ -94,8 +93,8 @@ def run(args: argparse.Namespace) -> int:
             sent += 1
             next_t += period
             time.sleep(max(0.0, next_t - time.monotonic()))
-        fl = _details(session, cfg, "flightlink")
-        sim = _details(session, cfg, "sim")
+        fl = _details(session, cfg, Service.FLIGHTLINK)
+        sim = _details(session, cfg, Service.SIM)
     lat = fl.get("cmd_to_mavlink_ms", {})
     wr = fl.get("setpoint_interval_ms", {})
     rx = sim.get("setpoints_received", {})
@@ -111,17 +110,19 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+@dataclass(frozen=True)
+class FlightlinkBenchConfig:
+    seconds: float = option(12.0, "how long to stream set-points (the figures cover the last 10 s)")
+    rate: float = option(20.0, "Command rate, Hz (the arbiter's)")
+    control: str = option("velocity", "flightlink's output", choices=["velocity", "rc", "attitude"])
+
+    def validate(self) -> None:
+        if not (10 <= self.seconds <= 600 and 1 <= self.rate <= 200):
+            raise ConfigError("--seconds must be in [10, 600] and --rate in [1, 200]")
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="omnirace bench flightlink", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--seconds", type=float, default=12.0,
-                   help="how long to stream set-points (default 12; figures cover the last 10 s)")
-    p.add_argument("--rate", type=float, default=20.0, help="Command rate, Hz (default 20, like the arbiter)")
-    p.add_argument("--control", choices=["velocity", "rc", "attitude"], default="velocity",
-                   help="flightlink's output (default velocity)")
-    args = p.parse_args(argv)
-    if not (10 <= args.seconds <= 600 and 1 <= args.rate <= 200):
-        p.exit(2, "omnirace bench flightlink: --seconds must be in [10, 600] and --rate in [1, 200]\n")
+    _p, args = parse(FlightlinkBenchConfig, "bench flightlink", argv, __doc__, raw_description=True)
     try:
         return run(args)
     except RuntimeError as e:

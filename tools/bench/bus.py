@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import json
 import socket
-import statistics
 import struct
 import subprocess
 import sys
@@ -22,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.bus import Bus, BusConfig, find_free_port_base, open_session
+from common.config import ConfigError, option
 from common.keys import Stream
 from common.messages import (
     Array,
@@ -35,6 +35,8 @@ from common.messages import (
     encode,
     new_header,
 )
+from common.stats import summary
+from tools.options import parse
 
 W, H = 848, 480
 
@@ -138,20 +140,19 @@ class Result:
     seconds: float
 
     def row(self) -> dict:
-        lat = sorted(self.latencies_ms)
-        p99 = lat[min(len(lat) - 1, int(0.99 * len(lat)))] if lat else float("nan")
+        s = summary(self.latencies_ms)
         return {
             "message": self.name,
             "transport": self.transport,
-            "n": len(lat),
-            "median_ms": round(statistics.median(lat), 3) if lat else None,
-            "p99_ms": round(p99, 3) if lat else None,
+            "n": s["n"],
+            "median_ms": s.get("median"),
+            "p99_ms": s.get("p99"),
             "msgs_per_s": round(self.received / self.seconds, 1) if self.seconds else None,
         }
 
 
 def _spawn(args: list[str]) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "common.bench", "_child", *args])
+    return subprocess.Popen([sys.executable, "-m", "tools.bench.bus", "_child", *args])
 
 
 def _zenoh_run(kind: str, n: int, rate: float, seconds: float) -> tuple[list[float], int]:
@@ -233,6 +234,18 @@ def run_bench(n_hand: int, n_frame: int, flood_s: float) -> list[dict]:
     return rows
 
 
+@dataclass(frozen=True)
+class BusBenchConfig:
+    n_hand: int = option(2000, "Hand messages for the latency run (at 200 Hz)")
+    n_frame: int = option(300, "Frame messages for the latency run (at 30 Hz)")
+    flood: float = option(2.0, "seconds of sending as fast as possible, for msgs/s")
+    json: bool = option(False, "print JSON lines instead of a table")
+
+    def validate(self) -> None:
+        if self.n_hand < 1 or self.n_frame < 1 or self.flood <= 0:
+            raise ConfigError("--n-hand and --n-frame must be at least 1, --flood positive")
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] == "_child":
@@ -245,13 +258,7 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--rate", type=float, default=0)
         p.add_argument("--seconds", type=float, default=0)
         return _child(p.parse_args(argv[1:]))
-    p = argparse.ArgumentParser(prog="omnirace bench bus", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--n-hand", type=int, default=2000, help="Hand messages for the latency run (at 200 Hz)")
-    p.add_argument("--n-frame", type=int, default=300, help="Frame messages for the latency run (at 30 Hz)")
-    p.add_argument("--flood", type=float, default=2.0, help="seconds of sending as fast as possible, for msgs/s")
-    p.add_argument("--json", action="store_true", help="print JSON lines instead of a table")
-    ns = p.parse_args(argv)
+    _p, ns = parse(BusBenchConfig, "bench bus", argv, __doc__, raw_description=True)
     rows = run_bench(ns.n_hand, ns.n_frame, ns.flood)
     if ns.json:
         for r in rows:
