@@ -4,14 +4,19 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo run test lint models schemas bench clean browser
+.PHONY: demo run test lint models schemas bench clean browser train-deps
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --upgrade --quiet pip
-	# torch==2.13.0 is pinned so pip takes the CPU wheel instead of a multi-GB CUDA build
-	$(BIN)/python -m pip install --quiet -e '.[all,test]'
+	# what the demo, the services and the tests need; no torch (training only: make train-deps)
+	$(BIN)/python -m pip install --quiet -e '.[vision,report,dashboard,study,test]'
 	touch $(STAMP)
+
+# torch for `omnirace gesture train`, the CPU build: from PyPI alone, Linux x86-64 resolves torch to the CUDA
+# build (several GB); PyTorch's CPU index has the pinned version as +cpu, which pip then prefers
+train-deps: $(STAMP)
+	$(BIN)/python -m pip install --quiet --extra-index-url https://download.pytorch.org/whl/cpu -e '.[train]'
 
 # the MediaPipe hand model, built once from the mediapipe 0.10.21 wheel on PyPI and cached
 models: $(STAMP)
@@ -31,9 +36,22 @@ lint: $(STAMP)
 # the tests mostly wait on processes and timers, so more workers than cores finish sooner
 TEST_WORKERS ?= 4
 
-test: models lint browser
+test: models lint browser docker-engine
 	$(BIN)/omnirace schemas --check
 	$(BIN)/pytest -q -n $(TEST_WORKERS) --dist worksteal
+
+# A Docker engine for the compose test (tests/test_compose.py, which skips without one), started with the shared
+# script where it can be (root, ../shared/tools/docker-engine.sh); the engine keeps its images and build cache in
+# /var/tmp/omnirace-docker between runs. An engine already reachable (DOCKER_HOST, the default socket) is used
+# as it is; elsewhere one line says why the test will be skipped.
+DOCKER_ENGINE ?= ../shared/tools/docker-engine.sh
+.PHONY: docker-engine
+docker-engine: $(STAMP)
+	@if [ -n "$$DOCKER_HOST" ] || docker info >/dev/null 2>&1; then :; \
+	elif [ "$$(id -u)" = 0 ] && [ -f $(DOCKER_ENGINE) ]; then \
+	  PATH="$(CURDIR)/$(BIN):$$PATH" bash $(DOCKER_ENGINE) start || \
+	  echo "docker-engine: $(DOCKER_ENGINE) could not start an engine: the compose test will be skipped"; \
+	else echo "docker-engine: no Docker engine, and $(DOCKER_ENGINE) needs root: the compose test will be skipped"; fi
 
 # Debian's Chromium for the dashboard's browser test (tests/test_dashboard_browser.py, which skips without it).
 # Installed with apt-get where that is possible (root, apt available); elsewhere one line says how, and the

@@ -20,6 +20,7 @@ import logging
 import os
 import random
 import socket
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -32,7 +33,7 @@ import zenoh
 from common import credentials
 from common.config import ConfigError, env_name, from_namespace, option
 from common.keys import STREAMS, Congestion, Keys, Priority, QoS, Service, Stream, check_vehicle, wrong_sender
-from common.messages import Header, Message, decode, encode
+from common.messages import Header, Message, MessageError, ServiceStatus, decode, encode
 
 log = logging.getLogger("omnirace.bus")
 
@@ -42,6 +43,8 @@ NODE_SLOTS = tuple(s.value for s in Service)
 TOOL_SLOTS = 6
 MESH_SIZE = len(NODE_SLOTS) + TOOL_SLOTS
 DEFAULT_PORT_BASE = 7450
+TOOL_CONNECT_TIMEOUT_S = 10.0  # how long a command-line tool waits for its router before it says so and stops
+CONNECT_NOTICE_S = 1.0  # a wait longer than this is said, so that a tool never looks hung
 ENCODING = "application/msgpack"
 
 _ZENOH_PRIORITY = {
@@ -130,10 +133,11 @@ def _free_tool_endpoint(cfg: BusConfig) -> str:
     return "tcp/127.0.0.1:0"  # every tool slot taken: this tool still reaches the services
 
 
-def zenoh_config(cfg: BusConfig, node: str | None) -> zenoh.Config:
-    """The Zenoh configuration for one process; `node` names its slot in the embedded mesh (None: a tool)."""
+def zenoh_config(cfg: BusConfig, node: str | None, connect_timeout: float | None = None) -> zenoh.Config:
+    """The Zenoh configuration for one process; `node` names its slot in the embedded mesh (None: a tool).
+    `connect_timeout`: a client gives up on its router after this many seconds (None: it keeps trying)."""
     conf = zenoh.Config.from_file(str(cfg.zenoh_config)) if cfg.zenoh_config is not None else zenoh.Config()
-    for path, value in _settings(cfg, node, listening=True).items():
+    for path, value in _settings(cfg, node, listening=True, connect_timeout=connect_timeout).items():
         conf.insert_json5(path, json.dumps(value))
     return conf
 
@@ -156,7 +160,8 @@ def external_tool_config(cfg: BusConfig) -> dict[str, Any]:
     return nested
 
 
-def _settings(cfg: BusConfig, node: str | None, listening: bool) -> dict[str, Any]:
+def _settings(cfg: BusConfig, node: str | None, listening: bool,
+              connect_timeout: float | None = None) -> dict[str, Any]:
     """Zenoh configuration path -> value, on top of Zenoh's defaults or of the --zenoh-config file."""
     out: dict[str, Any] = {}
     if cfg.zenoh_config is None:
@@ -171,9 +176,14 @@ def _settings(cfg: BusConfig, node: str | None, listening: bool) -> dict[str, An
     if cfg.connect:
         out["mode"] = "client"
         out["connect/endpoints"] = list(cfg.connect)
-        # A client keeps trying its router instead of giving up at start (services may start before it).
-        out["connect/timeout_ms"] = {"router": -1, "peer": -1, "client": -1}
-        out["connect/exit_on_failure"] = {"router": False, "peer": False, "client": False}
+        if connect_timeout is None:
+            # A service keeps trying its router instead of giving up at start (services may start before it).
+            out["connect/timeout_ms"] = {"router": -1, "peer": -1, "client": -1}
+            out["connect/exit_on_failure"] = {"router": False, "peer": False, "client": False}
+        else:
+            # A tool's user is waiting: no router (or one refusing the credentials) fails the open in time.
+            out["connect/timeout_ms"] = {"router": -1, "peer": -1, "client": max(1, int(connect_timeout * 1000))}
+            out["connect/exit_on_failure"] = {"router": False, "peer": False, "client": True}
     elif cfg.zenoh_config is None:
         out["mode"] = "peer"
         mesh = cfg.mesh_endpoints()
@@ -423,9 +433,35 @@ class Receiver:
             counters.error(self.log, f"handler of {key}", e)
 
 
+class Subscription:
+    """One subscription of a service, as its `subscribe` returns it. Most last as long as the service; one that
+    is wanted only for a while (the dashboard's frames, while a page is open) is ended with `close()`, after
+    which its worker returns and the watchdog does not take it for a worker that died."""
+
+    def __init__(self, transport: Transport, name: str, undeclare: Callable[[], None]):
+        self.name = name
+        self._transport = transport
+        self._undeclare = undeclare
+        self.thread: threading.Thread | None = None
+        self.closed = False
+
+    def close(self, timeout: float = 1.0) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        self._transport._retire(self.thread)  # first, so that the watchdog never sees it end unannounced
+        try:
+            self._undeclare()
+        except Exception as e:  # the session may be closing already: the worker ends all the same
+            self._transport.log.debug("closing %s: %s", self.name, e)
+        if self.thread is not None and self.thread is not threading.current_thread():
+            self.thread.join(timeout)
+
+
 class Transport:
     """What the service runtime needs of a bus, whatever carries the bytes: typed publishers, subscriptions whose
-    handlers run on worker threads through `Receiver`, liveliness watching, and the workers' health.
+    handlers run on worker threads through `Receiver`, liveliness watching, status queries, and the workers'
+    health.
 
     `Bus` is the Zenoh transport; `common.memory.MemoryBus` carries the same encoded payloads inside one process,
     for tests of a service's shell.
@@ -437,6 +473,7 @@ class Transport:
         self.counters = counters or Counters()
         self.log = logger or log
         self._threads: list[threading.Thread] = []
+        self._threads_lock = threading.Lock()
         self.closing = False  # set by the runtime before it closes the transport: workers may end from then on
 
     def publisher(self, stream: Stream, sender: str = "") -> Any:
@@ -444,14 +481,36 @@ class Transport:
         sender (Command: its source)."""
         raise NotImplementedError
 
-    def subscribe(self, stream: Stream, handler: Callable[[Any], None], *, name: str | None = None) -> None:
-        """Decode each sample of `stream` and call `handler(msg)` on a worker thread.
+    def subscribe(self, stream: Stream, handler: Callable[[Any], None], *,
+                  name: str | None = None) -> Subscription:
+        """Decode each sample of `stream` and call `handler(msg)` on a worker thread, until the transport or the
+        returned `Subscription` closes.
 
         Latest-only streams keep one sample: while the handler works, newer samples replace older ones, so a slow
         consumer sees the newest and never a queue. Reliable streams are delivered in order. Bad payloads are
         counted and dropped.
         """
         raise NotImplementedError
+
+    def _replies(self, key_expr: str, timeout: float) -> Iterator[tuple[str, bytes]]:
+        """(key, payload) of each answer to a query of `key_expr` that comes within `timeout` seconds."""
+        raise NotImplementedError
+
+    def query_statuses(self, timeout: float, service: str | None = None) -> list[ServiceStatus]:
+        """The status of every running service (or of `service`) that answers within `timeout` seconds, all
+        asked at once. A reply that does not decode is counted as rejected and left out."""
+        expr = self.keys.resolve("status/*") if service is None else self.keys.status(service)
+        out = []
+        for key, data in self._replies(expr, timeout):
+            try:
+                out.append(decode(data, ServiceStatus))
+            except MessageError as e:
+                self.counters.reject(self.log, key, str(e))
+        return out
+
+    def query_status(self, service: str, timeout: float) -> ServiceStatus | None:
+        """`service`'s status, or None when it gives none within `timeout` seconds."""
+        return next(iter(self.query_statuses(timeout, service)), None)
 
     def watch_alive(self, services: Iterable[str], on_change: Callable[[str, bool], None]) -> None:
         """Call `on_change(service, alive)` when one of `services` appears on the bus (its liveliness token) or
@@ -473,20 +532,31 @@ class Transport:
         except Exception as e:  # a handler bug must not end the watch
             self.counters.error(self.log, f"liveliness of {name}", e)
 
-    def _spawn(self, name: str, loop: Callable[[], None]) -> None:
+    def _spawn(self, name: str, loop: Callable[[], None]) -> threading.Thread:
         t = threading.Thread(target=loop, name=name, daemon=True)
+        with self._threads_lock:
+            self._threads.append(t)
         t.start()
-        self._threads.append(t)
+        return t
+
+    def _retire(self, thread: threading.Thread | None) -> None:
+        """A worker whose subscription was closed on purpose: its end is no failure."""
+        with self._threads_lock:
+            self._threads = [t for t in self._threads if t is not thread]
 
     def dead_workers(self) -> list[str]:
         """The names of subscription workers that ended although the bus is not closing."""
         if self.closing:
             return []
-        return [t.name for t in self._threads if not t.is_alive()]
+        with self._threads_lock:
+            threads = list(self._threads)
+        return [t.name for t in threads if not t.is_alive()]
 
     def join(self, timeout: float) -> None:
         deadline = time.monotonic() + timeout
-        for t in self._threads:
+        with self._threads_lock:
+            threads = list(self._threads)
+        for t in threads:
             t.join(max(0.0, deadline - time.monotonic()))
 
 
@@ -503,15 +573,30 @@ class Bus(Transport):
         spec = STREAMS[stream]
         return Publisher(self.session, self.keys.publication(stream, sender), spec.payload, spec.qos, self.counters)
 
-    def subscribe(self, stream: Stream, handler: Callable[[Any], None], *, name: str | None = None) -> None:
+    def subscribe(self, stream: Stream, handler: Callable[[Any], None], *,
+                  name: str | None = None) -> Subscription:
         # latest-only: RingChannel(1), where a newer sample replaces the one not taken yet
         spec = STREAMS[stream]
         key = self.keys.stream(stream)
         channel = zenoh.handlers.RingChannel(1) if spec.qos.latest_only else zenoh.handlers.FifoChannel(64)
         sub = self.session.declare_subscriber(key, channel)
         self._subs.append(sub)
-        self._start_worker(name or f"sub-{stream.value}", sub.handler, key, spec.payload, handler,
-                           per_sender=bool(spec.sender_field))
+        worker = name or f"sub-{stream.value}"
+
+        def undeclare() -> None:
+            with contextlib.suppress(ValueError):
+                self._subs.remove(sub)
+            sub.undeclare()  # closes the channel: the worker's recv() raises and it returns
+
+        handle = Subscription(self, worker, undeclare)
+        handle.thread = self._start_worker(worker, sub.handler, key, spec.payload, handler,
+                                           per_sender=bool(spec.sender_field))
+        return handle
+
+    def _replies(self, key_expr: str, timeout: float) -> Iterator[tuple[str, bytes]]:
+        for reply in self.session.get(key_expr, timeout=timeout):
+            if reply.ok is not None:  # an error reply says nothing about the service's state
+                yield str(reply.ok.key_expr), reply.ok.payload.to_bytes()
 
     def watch_alive(self, services: Iterable[str], on_change: Callable[[str, bool], None]) -> None:
         """See `Transport.watch_alive`: a dead process goes at once, a hung one after the lease."""
@@ -523,7 +608,7 @@ class Bus(Transport):
         self._subs.append(self.session.liveliness().declare_subscriber(self.keys.all_alive, on, history=True))
 
     def _start_worker(self, name: str, channel: Any, key: str, msg_type: type[Message], handler: Callable,
-                      per_sender: bool = False) -> None:
+                      per_sender: bool = False) -> threading.Thread:
         """`per_sender`: the stream has one key per sender, so each sample's key must match who it claims to be."""
         counters, logger = self.counters, self.log
         receive = Receiver(key, msg_type, handler, counters, logger, self.cfg.max_clock_skew, per_sender)
@@ -539,12 +624,53 @@ class Bus(Transport):
                     continue
                 receive(sample.payload, sample.key_expr if per_sender else None)
 
-        self._spawn(name, loop)
+        return self._spawn(name, loop)
+
+
+class ConnectError(RuntimeError):
+    """A tool could not reach its router in time; the message is one line for the user."""
+
+
+def open_tool_session(cfg: BusConfig, connect_timeout: float = TOOL_CONNECT_TIMEOUT_S,
+                      say: Callable[[str], None] | None = None) -> zenoh.Session:
+    """A tool's session. With --connect it gives up after `connect_timeout` seconds (ConnectError), saying what
+    it waits for once the wait is noticeable; Ctrl-C interrupts the wait, which Zenoh's native open would not
+    let through, so the open runs on a thread of its own."""
+    conf = zenoh_config(cfg, None, connect_timeout if cfg.connect else None)
+    result: dict[str, Any] = {}
+    done = threading.Event()
+
+    def opener() -> None:
+        try:
+            result["session"] = zenoh.open(conf)
+        except Exception as e:  # given to the waiting thread, which says it in one line
+            result["error"] = e
+        done.set()
+
+    threading.Thread(target=opener, name="zenoh open", daemon=True).start()
+    if not done.wait(CONNECT_NOTICE_S) and cfg.connect:
+        (say or _stderr)(f"waiting up to {connect_timeout:g} s for the router at {', '.join(cfg.connect)} "
+                         f"(as user {cfg.user})")
+    while not done.wait(0.1):
+        pass
+    if "error" in result:
+        if cfg.connect:
+            raise ConnectError(f"no router at {', '.join(cfg.connect)} within {connect_timeout:g} s: none "
+                               f"listening there, or it refused the credentials of user {cfg.user}") from None
+        raise ConnectError(f"cannot open a Zenoh session: {result['error']}") from None
+    return result["session"]
+
+
+def _stderr(text: str) -> None:
+    sys.stderr.write(text + "\n")
+    sys.stderr.flush()
 
 
 @contextlib.contextmanager
-def tool_session(cfg: BusConfig, wait: float = 1.5) -> Iterator[zenoh.Session]:
-    """A short-lived session for CLI tools, given a moment to join the mesh or the router."""
-    with open_session(cfg, None) as session:
+def tool_session(cfg: BusConfig, wait: float = 1.5,
+                 connect_timeout: float = TOOL_CONNECT_TIMEOUT_S) -> Iterator[zenoh.Session]:
+    """A short-lived session for CLI tools, given a moment to join the mesh or the router; ConnectError when a
+    router given with --connect does not take it within `connect_timeout` seconds."""
+    with open_tool_session(cfg, connect_timeout) as session:
         wait_for_peers(session, wait)
         yield session

@@ -53,6 +53,8 @@ class Service(enum.StrEnum):
     PILOT = "pilot"
     RECORDER = "recorder"
     DASHBOARD = "dashboard"
+    RC = "rc"  # the remote-controller baseline: sticks -> Command
+    FOXGLOVE = "foxglove"  # the live relay to the Foxglove app (its WebSocket protocol)
 
     @property
     def rig(self) -> bool:

@@ -12,13 +12,14 @@ Liveliness events reach a watcher on a thread of its own, as Zenoh's callbacks d
 from __future__ import annotations
 
 import collections
+import contextlib
 import logging
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
-from common.bus import BusConfig, Counters, Transport
+from common.bus import BusConfig, Counters, Subscription, Transport
 from common.keys import STREAMS, Stream
 from common.messages import Message, ServiceStatus, decode, encode
 from common.service import RuntimeContext
@@ -162,6 +163,12 @@ class Hub:
             reply = self._queryables.get(key)
         return reply() if reply is not None else None
 
+    def query_all(self, expr: str) -> list[tuple[str, bytes]]:
+        """(key, reply) of every queryable in the key expression `expr`."""
+        with self._lock:
+            replies = [(k, fn) for k, fn in self._queryables.items() if key_matches(expr, k)]
+        return [(k, fn()) for k, fn in replies]  # outside the lock: a reply may query in turn
+
 
 class Token:
     """A liveliness token: the service it names is alive until `undeclare()`."""
@@ -215,7 +222,8 @@ class MemoryBus(Transport):
         spec = STREAMS[stream]
         return MemoryPublisher(self.hub, self.keys.publication(stream, sender), spec.payload, self.counters)
 
-    def subscribe(self, stream: Stream, handler: Callable[[Any], None], *, name: str | None = None) -> None:
+    def subscribe(self, stream: Stream, handler: Callable[[Any], None], *,
+                  name: str | None = None) -> Subscription:
         channel = Channel(latest_only=STREAMS[stream].qos.latest_only)
         self._channels.append(channel)
         self.hub.subscribe(self.keys.stream(stream), channel)
@@ -233,7 +241,20 @@ class MemoryBus(Transport):
                     continue
                 receive(data, key)
 
-        self._spawn(name or f"sub-{stream.value}", loop)
+        worker = name or f"sub-{stream.value}"
+
+        def undeclare() -> None:
+            with contextlib.suppress(ValueError):
+                self._channels.remove(channel)
+            self.hub.unsubscribe(channel)  # closes the channel: the worker returns
+
+        handle = Subscription(self, worker, undeclare)
+        handle.thread = self._spawn(worker, loop)
+        return handle
+
+    def _replies(self, key_expr: str, timeout: float) -> Iterator[tuple[str, bytes]]:
+        # every queryable of this mesh is in this process and answers at once
+        yield from self.hub.query_all(key_expr)
 
     def watch_alive(self, services: Iterable[str], on_change: Callable[[str, bool], None]) -> None:
         wanted = {str(s) for s in services}

@@ -114,6 +114,7 @@ class CommandSource(enum.StrEnum):
     ARBITER = "arbiter"
     CONSOLE = "console"
     GROUND_STATION = "ground_station"  # flightlink's own Commands for what a forwarded ground station asked
+    RC = "rc"  # a gamepad or RC transmitter in USB joystick mode (omnirace rc)
 
 
 class Action(enum.StrEnum):
@@ -424,6 +425,9 @@ class Telemetry(Message):
     position_ned: Vector3 = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.0])
     velocity_ned: Annotated[list[MetresPerSecond], msgspec.Meta(min_length=3, max_length=3)] = msgspec.field(
         default_factory=lambda: [0.0, 0.0, 0.0])
+    # the autopilot's own time of position_ned (LOCAL_POSITION_NED's time since its boot), -1 unknown: the time
+    # to differentiate positions by, where the header's publication times would make speeds of the jitter
+    position_time: Seconds = -1.0
     attitude: Annotated[list[Radians], msgspec.Meta(min_length=3, max_length=3)] = msgspec.field(
         default_factory=lambda: [0.0, 0.0, 0.0])  # roll, pitch, yaw in radians
     battery_voltage: Annotated[float, msgspec.Meta(ge=0.0, le=1e3)] = 0.0

@@ -11,7 +11,8 @@ A recording must survive its recorder's death (kill -9, power cut of the laptop'
 an MCAP chunk and hands it to the OS at least every `FLUSH_INTERVAL_S` and whenever it reaches `CHUNK_BYTES`, and
 each schema and channel is written in the chunk of its first message, before it; so a file cut anywhere is a valid
 MCAP prefix that describes itself up to its last complete chunk. The reader goes through the file front to back
-(it never needs the summary at the end) and keeps every message of every complete chunk.
+(it never needs the summary at the end) and keeps every message of every complete chunk of its own msgpack
+channels; channels of other encodings (the Foxglove channels `omnirace export` writes beside them) are passed over.
 """
 
 from __future__ import annotations
@@ -184,6 +185,7 @@ class Recording:
                 raise RecordingError(f"{self.path}: not an MCAP recording")
             schemas: dict[int, str] = {}
             channels: dict[int, tuple[str, int]] = {}
+            foreign: set[int] = set()
             held: list[tuple[int, int, Recorded]] = []
             order = 0
             pos = len(magic)
@@ -220,8 +222,13 @@ class Recording:
                     if isinstance(r, McapSchema):
                         schemas[r.id] = r.name
                     elif isinstance(r, McapChannel):
-                        channels[r.id] = (r.topic, r.schema_id)
+                        if r.message_encoding == MESSAGE_ENCODING:
+                            channels[r.id] = (r.topic, r.schema_id)
+                        else:
+                            foreign.add(r.id)
                     elif isinstance(r, McapMessage):
+                        if r.channel_id in foreign:
+                            continue  # another encoding's view (an export's Foxglove channels): not our messages
                         if r.channel_id not in channels:
                             self.damaged += 1
                             continue

@@ -23,7 +23,7 @@ from typing import Any, Protocol
 
 import zenoh
 
-from common.bus import Bus, BusConfig, Counters, Transport, open_session
+from common.bus import Bus, BusConfig, Counters, Subscription, Transport, open_session
 from common.config import describe
 from common.keys import Keys, Stream
 from common.messages import Message, ServiceState, ServiceStatus, encode, new_header
@@ -76,9 +76,13 @@ class ServiceContext(Protocol):
 
     def publisher(self, stream: Stream, sender: str = "") -> Outlet: ...
 
-    def subscribe(self, stream: Stream, handler: Callable[[Any], None]) -> None: ...
+    def subscribe(self, stream: Stream, handler: Callable[[Any], None]) -> Subscription: ...
 
     def watch_alive(self, services: Iterable[str], on_change: Callable[[str, bool], None]) -> None: ...
+
+    def query_status(self, service: str, timeout: float) -> ServiceStatus | None: ...
+
+    def query_statuses(self, timeout: float) -> list[ServiceStatus]: ...
 
     def steady(self, stream: Stream, sender: str, period_s: float, max_hz: float, burst: int,
                make_message: Callable[[], Message], lock: AbstractContextManager[Any] | None = None,
@@ -175,12 +179,22 @@ class RuntimeContext:
         """`sender`: who publishes, for a stream with one key per sender (Command: its source)."""
         return self.bus.publisher(stream, sender)
 
-    def subscribe(self, stream: Stream, handler: Callable[[Any], None]) -> None:
-        self.bus.subscribe(stream, handler)
+    def subscribe(self, stream: Stream, handler: Callable[[Any], None]) -> Subscription:
+        """`handler(msg)` for each message of `stream` on a worker thread, until the service stops or the returned
+        subscription is closed."""
+        return self.bus.subscribe(stream, handler)
 
     def watch_alive(self, services: Iterable[str], on_change: Callable[[str, bool], None]) -> None:
         """`on_change(service, alive)` whenever one of `services` appears or goes (see `Transport.watch_alive`)."""
         self.bus.watch_alive(services, on_change)
+
+    def query_status(self, service: str, timeout: float) -> ServiceStatus | None:
+        """Another service's status, as `omnirace status` gets it; None when it gives none within `timeout`."""
+        return self.bus.query_status(service, timeout)
+
+    def query_statuses(self, timeout: float) -> list[ServiceStatus]:
+        """The status of every running service (this one included) that answers within `timeout` seconds."""
+        return self.bus.query_statuses(timeout)
 
     def steady(self, stream: Stream, sender: str, period_s: float, max_hz: float, burst: int,
                make_message: Callable[[], Message], lock: AbstractContextManager[Any] | None = None,
@@ -365,8 +379,7 @@ def run_service(name: str, cfg: Any, bus_cfg: BusConfig, setup: Callable[[Servic
             try:
                 ctx.run_setup(setup)
             except StartupError as e:
-                log.error("%s", e)
-                sys.stderr.write(f"{name}: {e}\n")
+                log.error("%s", e)  # the log is on stderr: said once
                 ctx.run_stop_hooks()
                 return 1
             token = session.liveliness().declare_token(bus.keys.alive(name))
@@ -380,5 +393,9 @@ def run_service(name: str, cfg: Any, bus_cfg: BusConfig, setup: Callable[[Servic
         ctx.join()
     except KeyboardInterrupt:
         pass
+    except zenoh.ZError as e:
+        # a port of the mesh taken, or an endpoint that cannot be listened on: one line, not Zenoh's traceback
+        log.error("cannot join the bus: %s", str(e).split(" at /")[0])
+        return 1
     log.info("stopped")
     return code

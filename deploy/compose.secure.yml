@@ -19,9 +19,9 @@ services:
     command: !override ["-c", "/etc/zenoh/acl/router-acl.json5", "--rest-http-port", "none"]
     volumes: !override
       - "./deploy/zenoh/acl/router-acl.json5:/etc/zenoh/acl/router-acl.json5:ro"
-      - "./deploy/zenoh/credentials/tls/ca.pem:/etc/zenoh/tls/ca.pem:ro"
-      - "./deploy/zenoh/credentials/tls/router.pem:/etc/zenoh/tls/router.pem:ro"
-      - "./deploy/zenoh/credentials/tls/router.key:/etc/zenoh/tls/router.key:ro"
+      - "${OMNIRACE_CREDENTIALS_DIR:-./deploy/zenoh/credentials}/tls/ca.pem:/etc/zenoh/tls/ca.pem:ro"
+      - "${OMNIRACE_CREDENTIALS_DIR:-./deploy/zenoh/credentials}/tls/router.pem:/etc/zenoh/tls/router.pem:ro"
+      - "${OMNIRACE_CREDENTIALS_DIR:-./deploy/zenoh/credentials}/tls/router.key:/etc/zenoh/tls/router.key:ro"
     # ROUTER_BIND=0.0.0.0 (or one interface's address) publishes it to other machines, still TLS-only
     ports: !override ["${ROUTER_BIND:-127.0.0.1}:7448:7448"]
 
@@ -29,49 +29,49 @@ services:
     environment: { <<: *tls-env, OMNIRACE_ZENOH_CONFIG: /etc/omnirace/zenoh/capture.json5 }
     volumes:
       - "./deploy/zenoh/acl/clients:/etc/omnirace/zenoh:ro"
-      - "./deploy/zenoh/credentials/tls/ca.pem:/etc/omnirace/tls/ca.pem:ro"
-      - "./deploy/zenoh/credentials/tls/capture.pem:/etc/omnirace/tls/capture.pem:ro"
-      - "./deploy/zenoh/credentials/tls/capture.key:/etc/omnirace/tls/capture.key:ro"
+      - "${OMNIRACE_CREDENTIALS_DIR:-./deploy/zenoh/credentials}/tls/ca.pem:/etc/omnirace/tls/ca.pem:ro"
+      - "${OMNIRACE_CREDENTIALS_DIR:-./deploy/zenoh/credentials}/tls/capture.pem:/etc/omnirace/tls/capture.pem:ro"
+      - "${OMNIRACE_CREDENTIALS_DIR:-./deploy/zenoh/credentials}/tls/capture.key:/etc/omnirace/tls/capture.key:ro"
   capture-realsense:
     environment: { <<: *tls-env, OMNIRACE_ZENOH_CONFIG: /etc/omnirace/zenoh/capture.json5 }
     volumes:
       - "./deploy/zenoh/acl/clients:/etc/omnirace/zenoh:ro"
-      - "./deploy/zenoh/credentials/tls/ca.pem:/etc/omnirace/tls/ca.pem:ro"
-      - "./deploy/zenoh/credentials/tls/capture.pem:/etc/omnirace/tls/capture.pem:ro"
-      - "./deploy/zenoh/credentials/tls/capture.key:/etc/omnirace/tls/capture.key:ro"
+      - "${OMNIRACE_CREDENTIALS_DIR:-./deploy/zenoh/credentials}/tls/ca.pem:/etc/omnirace/tls/ca.pem:ro"
+      - "${OMNIRACE_CREDENTIALS_DIR:-./deploy/zenoh/credentials}/tls/capture.pem:/etc/omnirace/tls/capture.pem:ro"
+      - "${OMNIRACE_CREDENTIALS_DIR:-./deploy/zenoh/credentials}/tls/capture.key:/etc/omnirace/tls/capture.key:ro"
   handpose:
     environment: { <<: *tls-env, OMNIRACE_ZENOH_CONFIG: /etc/omnirace/zenoh/handpose.json5 }
     volumes:
       - "./deploy/zenoh/acl/clients:/etc/omnirace/zenoh:ro"
-      - "./deploy/zenoh/credentials/tls/ca.pem:/etc/omnirace/tls/ca.pem:ro"
-      - "./deploy/zenoh/credentials/tls/handpose.pem:/etc/omnirace/tls/handpose.pem:ro"
-      - "./deploy/zenoh/credentials/tls/handpose.key:/etc/omnirace/tls/handpose.key:ro"
+      - "${OMNIRACE_CREDENTIALS_DIR:-./deploy/zenoh/credentials}/tls/ca.pem:/etc/omnirace/tls/ca.pem:ro"
+      - "${OMNIRACE_CREDENTIALS_DIR:-./deploy/zenoh/credentials}/tls/handpose.pem:/etc/omnirace/tls/handpose.pem:ro"
+      - "${OMNIRACE_CREDENTIALS_DIR:-./deploy/zenoh/credentials}/tls/handpose.key:/etc/omnirace/tls/handpose.key:ro"
   gesture:
     environment: { <<: *tls-env, OMNIRACE_ZENOH_CONFIG: /etc/omnirace/zenoh/gesture.json5 }
     volumes:
       - "./deploy/zenoh/acl/clients:/etc/omnirace/zenoh:ro"
-      - "./deploy/zenoh/credentials/tls/ca.pem:/etc/omnirace/tls/ca.pem:ro"
-      - "./deploy/zenoh/credentials/tls/gesture.pem:/etc/omnirace/tls/gesture.pem:ro"
-      - "./deploy/zenoh/credentials/tls/gesture.key:/etc/omnirace/tls/gesture.key:ro"
+      - "${OMNIRACE_CREDENTIALS_DIR:-./deploy/zenoh/credentials}/tls/ca.pem:/etc/omnirace/tls/ca.pem:ro"
+      - "${OMNIRACE_CREDENTIALS_DIR:-./deploy/zenoh/credentials}/tls/gesture.pem:/etc/omnirace/tls/gesture.pem:ro"
+      - "${OMNIRACE_CREDENTIALS_DIR:-./deploy/zenoh/credentials}/tls/gesture.key:/etc/omnirace/tls/gesture.key:ro"
   arbiter:
     environment: { <<: *tls-env, OMNIRACE_ZENOH_CONFIG: /etc/omnirace/zenoh/arbiter.json5 }
     volumes:
       - "./deploy/zenoh/acl/clients:/etc/omnirace/zenoh:ro"
-      - "./deploy/zenoh/credentials/tls/ca.pem:/etc/omnirace/tls/ca.pem:ro"
-      - "./deploy/zenoh/credentials/tls/arbiter.pem:/etc/omnirace/tls/arbiter.pem:ro"
-      - "./deploy/zenoh/credentials/tls/arbiter.key:/etc/omnirace/tls/arbiter.key:ro"
+      - "${OMNIRACE_CREDENTIALS_DIR:-./deploy/zenoh/credentials}/tls/ca.pem:/etc/omnirace/tls/ca.pem:ro"
+      - "${OMNIRACE_CREDENTIALS_DIR:-./deploy/zenoh/credentials}/tls/arbiter.pem:/etc/omnirace/tls/arbiter.pem:ro"
+      - "${OMNIRACE_CREDENTIALS_DIR:-./deploy/zenoh/credentials}/tls/arbiter.key:/etc/omnirace/tls/arbiter.key:ro"
 
   flightlink:
     environment:
       <<: *tls-env
       OMNIRACE_ZENOH_CONFIG: /etc/omnirace/zenoh/flightlink.json5
-      # tcp:172.31.57.10:5760 = the sim on the mavlink network; SITL: tcp:sitl:5760
+      # 172.31.57.10 = the autopilot on the mavlink network: the sim or the SITL, whichever profile runs
       OMNIRACE_LINK: ${OMNIRACE_LINK:-tcp:172.31.57.10:5760}
     volumes:
       - "./deploy/zenoh/acl/clients:/etc/omnirace/zenoh:ro"
-      - "./deploy/zenoh/credentials/tls/ca.pem:/etc/omnirace/tls/ca.pem:ro"
-      - "./deploy/zenoh/credentials/tls/flightlink.pem:/etc/omnirace/tls/flightlink.pem:ro"
-      - "./deploy/zenoh/credentials/tls/flightlink.key:/etc/omnirace/tls/flightlink.key:ro"
+      - "${OMNIRACE_CREDENTIALS_DIR:-./deploy/zenoh/credentials}/tls/ca.pem:/etc/omnirace/tls/ca.pem:ro"
+      - "${OMNIRACE_CREDENTIALS_DIR:-./deploy/zenoh/credentials}/tls/flightlink.pem:/etc/omnirace/tls/flightlink.pem:ro"
+      - "${OMNIRACE_CREDENTIALS_DIR:-./deploy/zenoh/credentials}/tls/flightlink.key:/etc/omnirace/tls/flightlink.key:ro"
     networks: [default, mavlink]
     # ground-station forwarding writes what it receives to the autopilot: not reachable from outside here
     ports: !reset []
@@ -80,9 +80,9 @@ services:
     environment: { <<: *tls-env, OMNIRACE_ZENOH_CONFIG: /etc/omnirace/zenoh/sim.json5 }
     volumes:
       - "./deploy/zenoh/acl/clients:/etc/omnirace/zenoh:ro"
-      - "./deploy/zenoh/credentials/tls/ca.pem:/etc/omnirace/tls/ca.pem:ro"
-      - "./deploy/zenoh/credentials/tls/sim.pem:/etc/omnirace/tls/sim.pem:ro"
-      - "./deploy/zenoh/credentials/tls/sim.key:/etc/omnirace/tls/sim.key:ro"
+      - "${OMNIRACE_CREDENTIALS_DIR:-./deploy/zenoh/credentials}/tls/ca.pem:/etc/omnirace/tls/ca.pem:ro"
+      - "${OMNIRACE_CREDENTIALS_DIR:-./deploy/zenoh/credentials}/tls/sim.pem:/etc/omnirace/tls/sim.pem:ro"
+      - "${OMNIRACE_CREDENTIALS_DIR:-./deploy/zenoh/credentials}/tls/sim.key:/etc/omnirace/tls/sim.key:ro"
     command: !override ["sim", "--mavlink", "tcp:172.31.57.10:5760", "--param", "FS_GCS_ENABLE=5", "--param",
                         "FS_GCS_TIMEOUT=3"]
     networks:
@@ -90,8 +90,10 @@ services:
       mavlink: { ipv4_address: 172.31.57.10 }
 
   sitl:
-    # the autopilot needs no Zenoh: it is on the mavlink network only, and its port is not published
-    networks: !override [mavlink]
+    # the autopilot needs no Zenoh: it is on the mavlink network only, at the sim's address (one of the two runs),
+    # and its port is not published
+    networks: !override
+      mavlink: { ipv4_address: 172.31.57.10 }
     ports: !reset []
 
 networks:

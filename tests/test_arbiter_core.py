@@ -269,6 +269,61 @@ def test_a_users_grammar_changes_the_behaviour(tmp_path: Path):
     assert [a for a, _ in actions(r.sequence(G.ROCK, G.THREE))] == [Action.ARM]
 
 
+def test_the_status_shows_the_half_done_sequence_what_each_next_gesture_would_do_and_the_cooldown():
+    r = Rig()
+    r.settle(0.3)
+    g = r.core.status()["grammar"]
+    assert (g["sequence"], g["next"], g["cooldown_s"], g["window_s"], g["holding"]) == ([], {}, 0.0, None, None)
+    assert g["rules"] == [["okay → thumbs_up", "arm"]]
+    r.hold(G.OKAY, 0.2)  # six frames: held for five frame intervals, short of the 0.4 s hold
+    h = r.core.status()["grammar"]["holding"]
+    assert h["label"] == "okay" and not h["counted"] and h["hold_s"] == 0.4
+    assert h["held_s"] == pytest.approx(5 * DT, abs=1e-3)
+    r.hold(G.OKAY, 0.4)
+    r.hold(G.NONE, 0.3)
+    g = r.core.status()["grammar"]
+    assert g["sequence"] == ["okay"] and g["next"] == {"thumbs_up": "arm"} and g["holding"] is None
+    assert 1.3 < g["window_s"] < 1.8  # okay counted 0.3 s of rest and some of its hold ago, of the 2 s window
+    cmds = r.hold(G.THUMBS_UP, 0.5)  # what the status said it would do, it does
+    assert [a for a, _ in actions(cmds)] == [Action.ARM]
+    g = r.core.status()["grammar"]
+    assert g["sequence"] == [] and 0.8 < g["cooldown_s"] <= 1.0
+    r.settle()
+    assert r.core.phase is Phase.ARMED
+    g = r.core.status()["grammar"]
+    assert g["cooldown_s"] == 0.0
+    assert g["rules"] == [["okay → thumbs_up", "disarm"], ["okay → one", "takeoff to 2 m"]]
+    r.sequence(G.OKAY)
+    assert r.core.status()["grammar"]["next"] == {"thumbs_up": "disarm", "one": "takeoff to 2 m"}
+    r.hold(G.NONE, 2.5)  # longer than the window: the sequence is forgotten
+    g = r.core.status()["grammar"]
+    assert g["sequence"] == [] and g["next"] == {}
+
+
+def test_the_status_shows_the_flying_rules_after_rock_and_the_exits_in_control():
+    r = Rig()
+    r.to_flying()
+    r.sequence(G.ROCK)
+    g = r.core.status()["grammar"]
+    assert g["sequence"] == ["rock"]
+    assert g["next"] == {"one": "speed 1", "two": "speed 2", "three": "speed 3", "four": "speed 4",
+                         "five": "speed 5", "thumbs_up": "control"}
+    r.hold(G.THUMBS_UP, 0.6)
+    r.settle(1.1)
+    assert r.core.phase is Phase.CONTROL
+    g = r.core.status()["grammar"]
+    assert g["sequence"] == [] and g["next"] == {"okay": "leave CONTROL", "rock": "leave CONTROL"}
+    r.hold(G.FIVE, 0.6)  # flying: five is no gesture of the grammar here
+    assert r.core.status()["grammar"]["holding"] is None
+    r.hold(G.ROCK, 0.2)
+    assert r.core.status()["grammar"]["holding"]["label"] == "rock"
+    r.hold(G.NONE, 0.2)
+    r.sequence(G.OKAY)  # leaves CONTROL and counts as the start of okay -> two
+    assert r.core.phase is Phase.FLYING
+    g = r.core.status()["grammar"]
+    assert g["sequence"] == ["okay"] and g["next"] == {"two": "land"}
+
+
 # ---------------------------------------------------------------------------------------------------------
 # what must not fire
 

@@ -132,11 +132,14 @@ def _run(*args: str, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
 def test_missing_or_unreadable_sources_fail_with_one_line(mesh: Mesh, tmp_path: Path) -> None:
     env = mesh.env()
     r = _run("--source", f"video:{tmp_path / 'nope.mp4'}", env=env)
-    assert r.returncode == 1 and f"capture: video {tmp_path / 'nope.mp4'}: no such file" in r.stderr.splitlines()
+    errors = [line for line in r.stderr.splitlines() if " ERROR " in line]  # said once, in the log
+    assert r.returncode == 1 and len(errors) == 1
+    assert errors[0].endswith(f"omnirace.capture: video {tmp_path / 'nope.mp4'}: no such file"), r.stderr
     fake = tmp_path / "fake.mp4"
     fake.write_text("not a video")
     r = _run("--source", f"video:{fake}", env=env)
-    assert r.returncode == 1 and any(line.startswith("capture: video:fake.mp4:") for line in r.stderr.splitlines())
+    errors = [line for line in r.stderr.splitlines() if " ERROR " in line]
+    assert r.returncode == 1 and len(errors) == 1 and "omnirace.capture: video:fake.mp4:" in errors[0], r.stderr
     r = _run("--source", f"images:{tmp_path}", env=env)
     assert r.returncode == 1 and "no image files" in r.stderr
     r = _run("--source", "webcam:17", env=env)

@@ -3,8 +3,9 @@
 sim, flightlink, arbiter, gesture, the virtual pilot, a synthetic camera and the dashboard run as real processes
 on a private mesh; Debian's Chromium, driven by Playwright, opens the page. The test subscribes to the bus itself
 and checks that what the page shows (gesture, arbiter state, altitude) is what was on the bus a moment before,
-presses HOVER and finds flightlink's answer on the page, kills a service to see it turn red, and lands with LAND
-after its confirmation. Screenshots go
+checks the grammar's progress against the arbiter's status and the track's gates on the trajectory, presses
+HOVER and finds flightlink's answer on the page, kills a service to see it turn red, and lands with LAND after
+its confirmation. Screenshots go
 to the test's tmp_path (and, with OMNIRACE_UPDATE_SCREENSHOTS=1, to docs/img/dashboard.png for the README).
 
 Needs /usr/bin/chromium (Debian's `chromium` package: `make browser` installs it) and the `playwright` Python
@@ -13,6 +14,7 @@ package; never downloads a browser.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -26,6 +28,7 @@ from common.autopilot import sim_args
 from common.bus import Bus, find_free_port_base
 from common.keys import Service, Stream
 from common.messages import Command, CommandSource, Gesture, Telemetry
+from common.track import load_track
 from services.gesture.core import DEFAULT_WEIGHTS
 from tests.support import REPO
 
@@ -89,7 +92,7 @@ def test_the_dashboard_shows_the_bus_sends_hover_and_turns_a_killed_service_red(
         pytest.skip(f"no gesture model at {DEFAULT_WEIGHTS}")
     t0 = time.monotonic()
     link = f"tcp:127.0.0.1:{find_free_port_base(1)}"
-    dash = mesh.start(Service.DASHBOARD, "--port", "0", wait_alive=False)
+    dash = mesh.start(Service.DASHBOARD, "--port", "0", "--track", "short", wait_alive=False)
     procs = [
         mesh.start(Service.SIM, "--mavlink", link, "--position-estimate-s", "0", *sim_args(), wait_alive=False),
         mesh.start(Service.FLIGHTLINK, "--link", link, wait_alive=False),
@@ -139,6 +142,16 @@ def test_the_dashboard_shows_the_bus_sends_hover_and_turns_a_killed_service_red(
                 assert shown["altitude"] == f"{-t.position_ned[2]:.2f} m"
                 for what, at in (("gesture", g_at), ("arbiter state", c_at), ("altitude", t_at)):
                     assert read_at - at <= FRESH_S, f"the page showed a {what} {read_at - at:.2f} s old"
+
+                # the grammar's progress as the arbiter reports it (in CONTROL only an exit gesture counts), and
+                # the track's gates, numbered, on the trajectory
+                arbiter = bus.query_status(Service.ARBITER, 2.0)
+                assert arbiter is not None
+                shown_next = json.loads(page.get_attribute("#arbiter-next", "data-next"))
+                assert shown_next == arbiter.details["grammar"]["next"] == {"okay": "leave CONTROL",
+                                                                            "rock": "leave CONTROL"}
+                assert page.get_attribute("#trajectory", "data-gates") == str(len(load_track("short").gates))
+                assert page.text_content("#trajectory-info").startswith("track short, 3 gates")
 
                 # HOVER: the page shows flightlink's answer, the Outcome of that command on the bus
                 page.click("#hover-btn")

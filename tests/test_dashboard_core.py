@@ -33,6 +33,7 @@ from common.messages import (
     decode,
     encode,
 )
+from common.track import Gate, Track
 from services.dashboard.core import (
     ACK_TIMEOUT_S,
     COMMAND_RATE_HZ,
@@ -159,13 +160,40 @@ def test_the_arbiters_reasons_are_listed_when_they_change():
 
 def test_arbiter_status_details_add_the_last_action_and_the_grammar_progress_when_reported():
     s = DashboardState(clock=Clock())
+    assert s.view()["arbiter"] is None
     s.on_status(status("arbiter", 1, 1, last_action="takeoff", last_action_why="okay -> one",
                        pending_action="", grammar={"sequence": ["okay"], "next": {"two": "land"},
                                                    "cooldown_s": float("nan")}))
     a = s.view()["arbiter"]
     assert a["last_action"] == "takeoff" and a["last_action_why"] == "okay -> one"
-    assert a["grammar"] == {"sequence": ["okay"], "next": {"two": "land"}, "cooldown_s": None}
+    assert a["grammar"] == {"sequence": ["okay"], "next": {"two": "land"}, "cooldown_s": None, "age_s": 0.0}
     json.dumps(a, allow_nan=False)
+
+
+def test_the_grammars_cooldown_and_window_count_down_between_two_status_replies():
+    clock = Clock()
+    s = DashboardState(clock=clock)
+    s.on_status(status("arbiter", 1, 1, grammar={"sequence": ["rock"], "next": {"one": "speed 1"},
+                                                 "cooldown_s": 0.5, "window_s": 1.5, "holding": None}))
+    clock.t += 0.3
+    g = s.view()["arbiter"]["grammar"]
+    assert (g["cooldown_s"], g["window_s"], g["age_s"]) == (0.2, 1.2, 0.3)
+    clock.t += 0.5
+    g = s.view()["arbiter"]["grammar"]
+    assert (g["cooldown_s"], g["window_s"]) == (0.0, 0.7)  # never below zero
+    assert g["sequence"] == ["rock"] and g["next"] == {"one": "speed 1"}
+
+
+def test_a_tracks_gates_are_in_the_view_numbered_with_the_ends_of_their_opening():
+    track = Track("two", "a test track", (Gate((6.0, 0.0, -2.0), 0.0, 2.0, 2.0), Gate((12.0, 3.0, -2.5), 90.0, 4.0, 1.5)))
+    v = DashboardState(track=track, clock=Clock()).view()["track"]
+    assert v["name"] == "two" and [g["number"] for g in v["gates"]] == [1, 2]
+    first, second = v["gates"]
+    # flown through northwards, the opening spans west to east; eastwards, north to south
+    assert first["centre"] == [6.0, 0.0] and first["ends"] == [[6.0, -1.0], [6.0, 1.0]]
+    assert second["ends"] == [[14.0, 3.0], [10.0, 3.0]]
+    assert (second["yaw_deg"], second["width"], second["height"], second["down"]) == (90.0, 4.0, 1.5, -2.5)
+    assert DashboardState(clock=Clock()).view()["track"] is None
 
 
 def test_hand_view_has_landmarks_palm_axes_and_distance():
@@ -249,6 +277,12 @@ def test_a_service_that_disappears_is_gone_and_rates_come_from_its_counters():
     assert g["health"] == "ok" and g["rx_hz"] is None
     s.on_status(status("gesture", 6, 1, pid=11, state=ServiceState.DEGRADED))
     assert by_name()["gesture"]["health"] == "degraded"
+    clock.t += 1.0
+    s.on_status(status("gesture", 35, 11, pid=11))  # a second after its first reply (5 in, 1 out)
+    clock.t += 0.2  # a reply soon after (the arbiter's is asked for five times a second): the rates stay
+    s.on_status(status("gesture", 37, 11, pid=11))
+    g = by_name()["gesture"]
+    assert (g["rx_hz"], g["tx_hz"], g["received"]) == (30.0, 10.0, 37)
     s.service_alive("recorder", True)  # not listed at start, shown once seen
     s.service_alive("dashboard", True)  # itself: the page is its proof of life
     assert [x["name"] for x in s.view()["services"]] == ["capture", "gesture", "recorder"]

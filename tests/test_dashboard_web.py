@@ -14,6 +14,7 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -35,6 +36,7 @@ from common.messages import (  # noqa: E402
     decode,
 )
 from common.service import StartupError  # noqa: E402
+from common.track import Gate, Track  # noqa: E402
 from services.dashboard.core import DashboardState  # noqa: E402
 from services.dashboard.main import STATIC, ImageMaker, WebServer  # noqa: E402
 from tests.support import REPO  # noqa: E402
@@ -171,6 +173,43 @@ def test_hover_and_confirmed_land_from_the_page_become_console_requests(served):
     assert cmd is not None and cmd.action is Action.LAND
 
 
+def test_the_track_goes_to_each_page_with_its_first_state_only():
+    track = Track("t", "", (Gate((6.0, 0.0, -2.0), 0.0, 2.0, 2.0),))
+    server = WebServer("127.0.0.1", 0, DashboardState(track=track), threading.Lock(), update_hz=20.0, image_hz=10.0,
+                       on_request=lambda: None, counters=Counters(), log=log)
+    server.start()
+
+    async def go():
+        async with aiohttp.ClientSession() as http:
+            for _ in range(2):  # a page that reconnects gets it again
+                async with http.ws_connect(server.url + "ws") as ws:
+                    first = await next_state(ws)
+                    assert first["track"]["gates"][0]["ends"] == [[6.0, -1.0], [6.0, 1.0]]
+                    with server.lock:
+                        server.state.on_gesture(Gesture(header=Header(seq=1, capture_time=1.0),
+                                                        label=GestureLabel.OKAY, confidence=0.9))
+                    server.notify()
+                    later = await next_state(ws, lambda s: s["gesture"] is not None)
+                    assert "track" not in later
+
+    try:
+        run(go())
+    finally:
+        server.stop()
+
+
+def test_a_track_that_cannot_be_loaded_is_one_line_at_start(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[[gate]]\nposition_ned = [1.0, 2.0]\n")
+    for spec, words in (("nowhere", "no such file and no shipped track of that name (shipped: "),
+                        (str(bad), "gate 1: position_ned must be [north, east, down] in metres")):
+        proc = subprocess.run([sys.executable, "-m", "services.dashboard", "--track", spec], cwd=REPO,
+                              capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2, proc.stderr
+        lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+        assert len(lines) == 1 and "--track: " in lines[0] and words in lines[0], proc.stderr
+
+
 def test_another_sites_page_and_host_are_refused_and_bad_page_messages_counted(served):
     counters = served.server.counters
     port = served.url.rsplit(":", 1)[1].strip("/")
@@ -240,8 +279,9 @@ def test_the_service_stops_with_one_line_and_exit_1_when_its_port_is_taken(mesh)
         proc = subprocess.run([sys.executable, "-m", "services.dashboard", "--port", str(port)], cwd=REPO,
                               env=mesh.env(), capture_output=True, text=True, timeout=60)
     assert proc.returncode == 1, proc.stderr
-    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("dashboard:")]
-    assert lines == [f"dashboard: port {port} on 127.0.0.1 is in use (another dashboard?): choose another with --port"]
+    why = f"port {port} on 127.0.0.1 is in use (another dashboard?): choose another with --port"
+    lines = [ln for ln in proc.stderr.splitlines() if "is in use" in ln]
+    assert len(lines) == 1 and lines[0].endswith(why), proc.stderr  # said once
     assert "Traceback" not in proc.stderr
     bad = subprocess.run([sys.executable, "-m", "services.dashboard", "--port", "70000"], cwd=REPO, env=mesh.env(),
                          capture_output=True, text=True, timeout=60)
@@ -271,6 +311,11 @@ def test_camera_frames_are_subscribed_to_only_while_a_page_is_open(mesh):
 
         run(go())
         assert until(lambda: not details()["frames_subscribed"]), "frames still subscribed with no page open"
+
+    # an observer yields the CPU to the flight's services: every thread of it (Zenoh's, the web server's) is niced
+    tasks = list(Path(f"/proc/{dash.proc.pid}/task").iterdir())
+    nices = {int((t / "stat").read_text().rsplit(")", 1)[1].split()[16]) for t in tasks}
+    assert len(tasks) > 5 and nices == {10}, nices
 
 
 BOMB = """

@@ -77,12 +77,13 @@ def test_every_compose_service_runs_a_real_entry_point_with_real_settings():
 
 
 def test_images_and_targets_exist_in_the_dockerfile():
-    dockerfile = (REPO / "deploy" / "Dockerfile").read_text()
-    targets = set(re.findall(r"^FROM \S+ AS (\S+)", dockerfile, flags=re.M))
     for profiles in PROFILES:
         for name, svc in compose_config(profiles)["services"].items():
             if "build" in svc:
-                assert svc["build"]["target"] in targets, f"{name}: unknown build target"
+                build = svc["build"]
+                dockerfile = (Path(build["context"]) / build.get("dockerfile", "Dockerfile")).read_text()
+                targets = set(re.findall(r"^FROM \S+ AS (\S+)", dockerfile, flags=re.M))
+                assert build.get("target") in targets, f"{name}: unknown build target {build.get('target')}"
 
 
 @pytest.mark.parametrize("name", ["router.json5", "client.json5"])

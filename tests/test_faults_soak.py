@@ -170,7 +170,17 @@ def test_the_tap_times_set_points_by_their_arrival_not_by_when_its_thread_reads_
                 assert data == b"set-point"
                 return t_sent, t, t_read
 
-    t_sent, t, t_read = late_read(stamped=True)
+    # Linux turns receive stamps on for the whole machine a moment after the first socket asks (a deferred work
+    # item, late on a loaded machine); until then a packet gets the time it is read. A socket that keeps asking
+    # holds them on, and the probe waits until a packet shows its arrival time.
+    keeper = socket.socket()
+    stamp_arrivals(keeper)
+    deadline = time.monotonic() + 5.0
+    with keeper:
+        while True:
+            t_sent, t, t_read = late_read(stamped=True)
+            if t < t_read - 0.02 or time.monotonic() > deadline:
+                break
     assert t_sent - 0.001 <= t <= t_sent + 0.02 < t_read, (t - t_sent, t_read - t_sent)
     # without the kernel's stamp all it can tell is when it read them
     t_sent, t, t_read = late_read(stamped=False)

@@ -157,7 +157,7 @@ def test_services_without_a_model_exit_with_one_line(tmp_path: Path, mesh: Mesh)
     r = subprocess.run([sys.executable, "-m", "services.handpose"], cwd=REPO, env=env, capture_output=True, text=True,
                        timeout=60)
     assert r.returncode == 1
-    lines = [line for line in r.stderr.splitlines() if line.startswith("handpose: ")]
+    lines = [line for line in r.stderr.splitlines() if " ERROR " in line and "omnirace.handpose: " in line]
     assert len(lines) == 1 and "omnirace models fetch" in lines[0], r.stderr
     r = subprocess.run([sys.executable, "-c", "import sys; from services.handpose.models import main; "
                         "sys.exit(main(['path']))"], cwd=REPO, env=env, capture_output=True, text=True, timeout=60)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import statistics
 import threading
 import time
@@ -85,7 +86,11 @@ def test_video_through_capture_and_handpose(video: str, backend: str, mesh: Mesh
     frames, hands = rec.frames, rec.hands
     print(f"{video}: {len(frames)}/{n_frames} frames, {len(hands)} hands, "
           f"{sum(h.detected for h in hands)} detected; handpose status {st.details if st else None}")
-    assert len(frames) >= 0.9 * n_frames, f"{len(frames)} of {n_frames} frames published\n{capture.output}"
+    # paced in real time, capture skips the frames it is late for on a loaded machine, as a live camera would;
+    # what it says it published must all arrive
+    published = int(re.search(r"after (\d+) frames", capture.output).group(1))
+    assert published >= 0.6 * n_frames, f"{published} of {n_frames} frames published\n{capture.output}"
+    assert len(frames) >= 0.95 * published, f"{len(frames)} of {published} published frames arrived"
     # published at the video's own rate, not as fast as possible
     span = frames[-1].header.capture_time - frames[0].header.capture_time
     assert 0.8 * (n_frames - 1) / fps < span < 2.0 * (n_frames - 1) / fps, span

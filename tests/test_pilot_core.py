@@ -26,6 +26,7 @@ from common.messages import (
     encode,
     new_header,
 )
+from common.track import Gate, load_track
 from services.arbiter.control import ControlMapping, PoseMapper, shape
 from services.arbiter.core import Arbiter, SafetyRules
 from services.arbiter.grammar import load_grammar
@@ -45,7 +46,6 @@ from services.pilot.core import (
     steer,
 )
 from services.pilot.evaluate import GateCounter
-from services.pilot.track import Gate, load_track
 
 G = GestureLabel
 

@@ -20,9 +20,9 @@ import pytest
 from common.bus import Bus
 from common.keys import Stream
 from common.messages import Hand, ServiceStatus, decode
+from common.track import load_track
 from services.gesture.core import DEFAULT_WEIGHTS
 from services.handpose.core import pose_from_points
-from services.pilot.track import load_track
 from tests.support import REPO
 
 
@@ -111,3 +111,36 @@ def test_demo_rejects_bad_arguments_before_starting_anything(tmp_path, capsys):
     assert demo_main(["--gesture-model", str(tmp_path / "w.npz"), "--out", str(tmp_path / "r")]) == 2
     assert "--gesture-model" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.slow
+def test_demo_with_link_measures_the_race_as_the_simulators_own_trajectory(tmp_path, mesh):
+    """`--link` takes positions from Telemetry only: stamped by the autopilot's clock they must give the race the
+    simulator logged itself (the extra Telemetry flightlink publishes on each outcome made 30 m/s of jitter)."""
+    from common.autopilot import sim_args
+    from common.bus import find_free_port_base
+    from services.pilot.evaluate import evaluate, from_samples
+
+    model = gesture_model()
+    port = find_free_port_base(1)
+    sim_csv = tmp_path / "sim_trajectory.csv"
+    # an autopilot of its own, on another mesh than the demo's: the demo reaches it by MAVLink only
+    mesh.start("sim", "--mavlink", f"tcp:127.0.0.1:{port}", "--position-estimate-s", "1", "--trajectory",
+               str(sim_csv), *sim_args())
+    out = tmp_path / "report"
+    env = dict(os.environ, OMNIRACE_GESTURE_MODEL=str(model), PYTHONUNBUFFERED="1")
+    proc = subprocess.run([sys.executable, "-m", "services.pilot.demo", "--track", "short", "--out", str(out),
+                           "--link", f"tcp:127.0.0.1:{port}", "--timeout", "150"], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=200)
+    assert proc.returncode == 0, f"{proc.stdout}\n{proc.stderr}"
+    assert (out / "telemetry_trajectory.csv").is_file() and not (out / "trajectory.csv").exists()
+    seen = json.loads((out / "metrics.json").read_text())
+    # the simulator's log on its physics clock (column t), the clock its positions were computed on; its wall
+    # time column is when each row was written, which a loaded machine delays
+    with sim_csv.open() as f:
+        rows = list(csv.DictReader(f))
+    truth = evaluate(from_samples([(float(r["t"]), [float(r["north"]), float(r["east"]), float(r["down"])])
+                                   for r in rows], str(sim_csv)), load_track("short"))
+    assert seen["complete"] and truth.complete
+    for name in ("lap_time_s", "path_length_m", "average_velocity_ms", "max_velocity_ms"):
+        assert seen[name] == pytest.approx(getattr(truth, name), rel=0.02), name

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from common.track import Gate, Track, TrackError, builtin_tracks, load_track, parse_track
 from services.pilot.evaluate import GateCounter, Trajectory, TrajectoryError, evaluate, load_csv
 from services.pilot.race import main as race_main
-from services.pilot.track import Gate, Track, TrackError, builtin_tracks, load_track, parse_track
 
 NORTH = Gate((4.0, 0.0, -2.0), 0.0, 2.0, 2.0)  # flown through heading north
 EAST = Gate((8.0, 3.0, -2.0), 90.0, 2.0, 2.0)  # flown through heading east

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import enum
+import importlib.util
 import os
 import re
 import types
@@ -23,6 +24,33 @@ from common.config import ENV_PREFIX, ConfigError, add_arguments, flag_name, fro
 from common.config import env_name as service_env_name
 
 C = TypeVar("C")
+
+# a module of an optional extra -> what it is and the extra of pyproject.toml that brings it
+EXTRAS: dict[str, tuple[str, str]] = {
+    "cv2": ("OpenCV", "vision"),
+    "mediapipe": ("MediaPipe", "vision"),
+    "ai_edge_litert": ("LiteRT", "vision"),
+    "pyrealsense2": ("the RealSense library", "realsense"),
+    "matplotlib": ("matplotlib", "report"),
+    "aiohttp": ("aiohttp", "dashboard"),
+    "foxglove": ("the Foxglove SDK", "foxglove"),
+    "torch": ("PyTorch", "train"),
+}
+
+
+def installed(module: str) -> bool:
+    """Whether `module` can be imported here (without importing it)."""
+    try:
+        return importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):
+        return False
+
+
+def needs(module: str) -> str:
+    """One line saying what a command needs when `module` (of an extra) is not installed, and how to get it."""
+    top = module.split(".")[0]
+    what, extra = EXTRAS.get(top, (top, "all"))
+    return f"needs {what}: pip install 'omnirace[{extra}]' (from the repository: pip install -e '.[{extra}]')"
 
 
 def env_name(tool: str, field_name: str) -> str:
@@ -58,9 +86,12 @@ def _default_text(f: dataclasses.Field) -> str:
 
 
 def parser(cls: type, tool: str, description: str, positional: tuple[str, ...] = (),
-           raw_description: bool = False) -> argparse.ArgumentParser:
+           raw_description: bool = False, aliases: Mapping[str, tuple[str, ...]] | None = None
+           ) -> argparse.ArgumentParser:
     """`omnirace TOOL`'s parser: the nested configs' flags as the services have them, then one flag per own
-    setting (a positional argument for those named in `positional`); each help names its variable."""
+    setting (a positional argument for those named in `positional`); each help names its variable. `aliases`:
+    more flags for a setting (field name -> flags), where two tools name the same thing differently."""
+    aliases = aliases or {}
     p = argparse.ArgumentParser(prog=f"omnirace {tool}", description=description,
                                 formatter_class=argparse.RawDescriptionHelpFormatter if raw_description
                                 else argparse.HelpFormatter)
@@ -85,7 +116,10 @@ def parser(cls: type, tool: str, description: str, positional: tuple[str, ...] =
             p.add_argument(f.name, nargs="*" if many else "?", default=None, help=help_text, **kind)
         else:
             metavar = {} if inner is bool else {"metavar": f.name.upper()}
-            p.add_argument(flag_name(f.name), dest=f.name, default=None, help=help_text, **kind, **metavar)
+            also = aliases.get(f.name, ())
+            if also:
+                help_text = f"{help_text} (also {', '.join(also)})"
+            p.add_argument(flag_name(f.name), *also, dest=f.name, default=None, help=help_text, **kind, **metavar)
     return p
 
 
@@ -124,10 +158,11 @@ def build(cls: type[C], tool: str, ns: argparse.Namespace | None = None,
 
 
 def parse(cls: type[C], tool: str, argv: list[str] | None, description: str, positional: tuple[str, ...] = (),
-          raw_description: bool = False) -> tuple[argparse.ArgumentParser, C]:
+          raw_description: bool = False, aliases: Mapping[str, tuple[str, ...]] | None = None
+          ) -> tuple[argparse.ArgumentParser, C]:
     """Parse argv into the tool's config; on a bad value exit 2 with one line saying what and where. The parser
     is returned too, for the tool's own usage errors."""
-    p = parser(cls, tool, description, positional, raw_description)
+    p = parser(cls, tool, description, positional, raw_description, aliases)
     ns = p.parse_args(argv)
     try:
         return p, build(cls, tool, ns, positional=positional)

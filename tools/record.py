@@ -23,7 +23,14 @@ from typing import Any
 import msgspec
 import zenoh
 
-from common.bus import BusConfig, declare_raw_publisher, schema_of, tool_session
+from common.bus import (
+    TOOL_CONNECT_TIMEOUT_S,
+    BusConfig,
+    ConnectError,
+    declare_raw_publisher,
+    schema_of,
+    tool_session,
+)
 from common.config import ConfigError, option
 from common.keys import STREAMS, Stream, payload_for_key, stream_of
 from common.messages import (
@@ -43,6 +50,8 @@ from tools.options import parse
 log = logging.getLogger("omnirace.record")
 REPLAY_STAGE = "replay"
 POLL_S = 0.1  # how often the recorder looks at its deadline and flushes while no message comes
+# `omnirace spy` names its time limit --timeout: either word works for both
+ALIASES = {"duration": ("--timeout",)}
 
 
 @dataclass(frozen=True)
@@ -51,7 +60,8 @@ class RecordConfig:
     out: Path = option(help="the .mcap file to write")
     keyexpr: str = option("**", "relative to the vehicle unless it starts with omnirace/ (** = everything of the "
                                 "vehicle)")
-    duration: float = option(0.0, "stop after S seconds; 0 = until Ctrl-C")
+    duration: float = option(0.0, "stop after S seconds, the wait for a --connect router included; 0 = until "
+                                  "Ctrl-C")
     count: int = option(0, "stop after N messages; 0 = no limit")
 
     def validate(self) -> None:
@@ -82,7 +92,7 @@ class ReplayConfig:
 
 def cmd_record(argv: list[str]) -> int:
     _p, cfg = parse(RecordConfig, "record", argv, "Record every message matching KEYEXPR, with its time, into an "
-                    "MCAP file.", positional=("keyexpr",))
+                    "MCAP file.", positional=("keyexpr",), aliases=ALIASES)
     key = cfg.bus.keys.resolve(cfg.keyexpr)
     out = cfg.out
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -98,6 +108,7 @@ def cmd_record(argv: list[str]) -> int:
         # the launchers stop a tool with SIGTERM: close the file as Ctrl-C does rather than leave it cut short
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
     failed = 0
+    connect_error = ""
 
     def write(r: Recorded) -> None:
         nonlocal failed
@@ -116,7 +127,7 @@ def cmd_record(argv: list[str]) -> int:
             failed += 1
             log.warning("could not flush %s: %s", out, e)
     try:
-        with tool_session(cfg.bus, wait=0.5) as session:
+        with tool_session(cfg.bus, wait=0.5, connect_timeout=cfg.duration or TOOL_CONNECT_TIMEOUT_S) as session:
             session.declare_subscriber(key, on_sample)
             sys.stderr.write(f"recording {key} to {out} (Ctrl-C stops)\n")
             while not stop.is_set():
@@ -130,12 +141,18 @@ def cmd_record(argv: list[str]) -> int:
                     idle_flush()
                     continue
                 write(r)
+    except ConnectError as e:
+        connect_error = str(e)
     except KeyboardInterrupt:
         pass
     finally:
         while not q.empty() and not (cfg.count and rec.count >= cfg.count):
             write(q.get_nowait())
         rec.close()
+    if connect_error:
+        out.unlink(missing_ok=True)  # an empty recording would look like a quiet bus
+        sys.stderr.write(f"omnirace record: {connect_error}; nothing recorded\n")
+        return 1
     bad = f" ({rec.undecodable} of them not valid messages)" if rec.undecodable else ""
     lost = f"; {failed} could not be written" if failed else ""
     sys.stderr.write(f"recorded {rec.count} messages to {out}{bad}{lost}\n")
@@ -182,6 +199,9 @@ def cmd_replay(argv: list[str]) -> int:
     except KeyboardInterrupt:
         pass
     except RecordingError as e:
+        sys.stderr.write(f"omnirace replay: {e}\n")
+        return 1
+    except ConnectError as e:
         sys.stderr.write(f"omnirace replay: {e}\n")
         return 1
     if recording.truncated:

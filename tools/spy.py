@@ -9,7 +9,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from common.bus import BusConfig, schema_of, tool_session
+from common.bus import TOOL_CONNECT_TIMEOUT_S, BusConfig, ConnectError, schema_of, tool_session
 from common.config import ConfigError, option
 from common.keys import payload_for_key
 from common.messages import BY_SCHEMA, MessageError, decode, to_builtins
@@ -17,6 +17,8 @@ from tools.options import parse
 
 TOOL = "spy"
 QUEUE_SIZE = 1000  # a slow terminal must not grow memory; spy is for looking, not recording
+# `omnirace record` names its time limit --duration: either word works for both
+ALIASES = {"timeout": ("--duration",)}
 
 
 @dataclass(frozen=True)
@@ -25,7 +27,8 @@ class SpyConfig:
     keyexpr: str = option("**", "key expression, relative to the vehicle unless it starts with omnirace/ "
                                 "(** = everything of the vehicle)")
     count: int = option(0, "stop after N samples (exit 1 if the timeout comes first); 0 = no limit")
-    timeout: float = option(0.0, "stop after S seconds; 0 = run until Ctrl-C")
+    timeout: float = option(0.0, "stop after S seconds, the wait for a --connect router included; 0 = run until "
+                                 "Ctrl-C")
 
     def validate(self) -> None:
         if self.count < 0:
@@ -48,7 +51,7 @@ def describe_sample(key: str, payload: bytes, schema: str | None) -> dict[str, A
 
 def main(argv: list[str] | None = None) -> int:
     _p, cfg = parse(SpyConfig, TOOL, argv, "Subscribe to KEYEXPR and print one JSON object per sample (key, type, "
-                    "payload).", positional=("keyexpr",))
+                    "payload).", positional=("keyexpr",), aliases=ALIASES)
     key = cfg.bus.keys.resolve(cfg.keyexpr)
     samples: queue.Queue = queue.Queue(maxsize=QUEUE_SIZE)
 
@@ -61,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     n = 0
     deadline = time.monotonic() + cfg.timeout if cfg.timeout > 0 else None
     try:
-        with tool_session(cfg.bus, wait=0.5) as session:
+        with tool_session(cfg.bus, wait=0.5, connect_timeout=cfg.timeout or TOOL_CONNECT_TIMEOUT_S) as session:
             session.declare_subscriber(key, on_sample)
             while not cfg.count or n < cfg.count:
                 remaining = None if deadline is None else deadline - time.monotonic()
@@ -74,6 +77,9 @@ def main(argv: list[str] | None = None) -> int:
                 sys.stdout.write(json.dumps(describe_sample(k, payload, schema)) + "\n")
                 sys.stdout.flush()
                 n += 1
+    except ConnectError as e:
+        sys.stderr.write(f"omnirace spy: {e}\n")
+        return 1
     except KeyboardInterrupt:
         return 0
     except BrokenPipeError:

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import dataclass
 from typing import Any
 
-from common.bus import BusConfig, tool_session
-from common.config import option
+from common.bus import TOOL_CONNECT_TIMEOUT_S, BusConfig, ConnectError, tool_session
+from common.config import ConfigError, option
 from common.keys import Keys
 from common.messages import MessageError, ServiceStatus, decode, to_builtins
 from tools.options import parse
@@ -19,6 +20,11 @@ TOOL = "status"
 class StatusConfig:
     bus: BusConfig
     json: bool = option(False, "one JSON object per service instead of a table")
+    timeout: float = option(TOOL_CONNECT_TIMEOUT_S, "seconds to wait for a --connect router before giving up")
+
+    def validate(self) -> None:
+        if not self.timeout > 0:
+            raise ConfigError(f"--timeout {self.timeout} must be positive")
 
 
 def live_services(session: Any, keys: Keys, timeout: float = 1.0) -> list[str]:
@@ -45,9 +51,15 @@ def query_status(session: Any, keys: Keys, name: str, timeout: float = 1.0) -> S
 
 def main(argv: list[str] | None = None) -> int:
     _p, cfg = parse(StatusConfig, TOOL, argv, "List the live services (from liveliness) with their status.")
-    with tool_session(cfg.bus) as session:
-        names = live_services(session, cfg.bus.keys)
-        rows = [(n, query_status(session, cfg.bus.keys, n)) for n in names]
+    try:
+        with tool_session(cfg.bus, connect_timeout=cfg.timeout) as session:
+            names = live_services(session, cfg.bus.keys)
+            rows = [(n, query_status(session, cfg.bus.keys, n)) for n in names]
+    except ConnectError as e:
+        sys.stderr.write(f"omnirace status: {e}\n")
+        return 1
+    except KeyboardInterrupt:
+        return 130
     if cfg.json:
         for name, st in rows:
             out = to_builtins(st) if isinstance(st, ServiceStatus) else {"service": name, "error": st}

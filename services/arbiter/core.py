@@ -300,7 +300,58 @@ class Arbiter:
             "neutral_pose": list(self.mapper.neutral) if self.mapper.neutral else None,
             "control_epoch": self.control_epoch,
             "dropped": dict(self.dropped),
+            "grammar": self.grammar_progress(),
         }
+
+    def grammar_progress(self) -> dict[str, Any]:
+        """Where the operator is in the grammar, for a display: the gestures counted so far of a sequence that is
+        half done, what each next gesture would do, the cooldown and the sequence's window left (seconds), the
+        gesture held now and how long it has been held, and the rules of this state."""
+        now = self.clock()
+        t = self.grammar.timing
+        control = self.phase is Phase.CONTROL
+        # in CONTROL only an exit gesture counts: it leaves CONTROL and starts a sequence of FLYING afresh
+        rules = self.grammar.rules_for(Phase.FLYING if control else self.phase)
+        history = [] if control else list(self._history)
+        if history and now - history[-1][1] > t.window_s:
+            history = []  # the next gesture would start again
+        labels = tuple(g for g, _ in history)
+        started: tuple[GestureLabel, ...] = ()
+        for k in range(min(len(labels), self.grammar.longest - 1), 0, -1):
+            if any(len(r.sequence) > k and r.sequence[:k] == labels[-k:] for r in rules):
+                started = labels[-k:]
+                break
+        nexts: dict[str, str] = {}
+        for g in GestureLabel:
+            if g is GestureLabel.NONE or (control and g not in self.grammar.control.exit):
+                continue
+            rule = _completed(rules, (*labels, g)[-self.grammar.longest:])
+            if rule is not None:
+                nexts[g.value] = f"leave CONTROL, {self._effect(rule)}" if control else self._effect(rule)
+            elif control:
+                nexts[g.value] = "leave CONTROL"
+        hold, holding = self._hold, None
+        label = hold.label
+        if (label is not None and (not control or label in self.grammar.control.exit)
+                and now - hold.last <= self.safety.stale_s):
+            holding = {"label": label.value, "held_s": round(now - hold.since, 3), "hold_s": t.hold_s,
+                       "counted": hold.counted}
+        return {
+            "sequence": [g.value for g in started],
+            "next": nexts,
+            "cooldown_s": round(max(0.0, self._cooldown_until - now), 3),
+            "window_s": round(t.window_s - (now - history[-1][1]), 3) if started else None,
+            "holding": holding,
+            "rules": [[r.describe(), self._effect(r)] for r in rules],
+        }
+
+    def _effect(self, rule: Rule) -> str:
+        """What a rule does, in a few words."""
+        if rule.action is RuleAction.TAKEOFF:
+            return f"takeoff to {rule.height or self.takeoff_height:g} m"
+        if rule.action is RuleAction.SPEED:
+            return f"speed {rule.value}"
+        return rule.action.value
 
     # ------------------------------------------------------------------------------------------------------
     # internals
@@ -526,15 +577,11 @@ class Arbiter:
             self._history.clear()
         self._history.append((label, now))
         del self._history[: -self.grammar.longest]
-        labels = tuple(g for g, _ in self._history)
-        candidates = sorted(self.grammar.rules_for(self.phase), key=lambda r: -len(r.sequence))
-        for rule in candidates:
-            n = len(rule.sequence)
-            if labels[-n:] == rule.sequence:
-                self._history.clear()
-                self._cooldown_until = now + self.grammar.timing.cooldown_s
-                self._fire(rule, now)
-                return
+        rule = _completed(self.grammar.rules_for(self.phase), tuple(g for g, _ in self._history))
+        if rule is not None:
+            self._history.clear()
+            self._cooldown_until = now + self.grammar.timing.cooldown_s
+            self._fire(rule, now)
 
     def _fire(self, rule: Rule, now: float) -> None:
         why = rule.describe()
@@ -614,6 +661,14 @@ class Arbiter:
         elif action is Action.LAND and self.phase is Phase.LANDING and self._airborne():
             self._set_phase(Phase.FLYING, text)
         self._note = text
+
+
+def _completed(rules: list[Rule], labels: tuple[GestureLabel, ...]) -> Rule | None:
+    """The rule the gestures counted so far (oldest first) complete, the longest first, or None."""
+    for rule in sorted(rules, key=lambda r: -len(r.sequence)):
+        if labels[-len(rule.sequence):] == rule.sequence:
+            return rule
+    return None
 
 
 def _clip(text: str) -> str:

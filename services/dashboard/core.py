@@ -7,8 +7,11 @@ after the page acknowledged the previous one, so a slow link gets fewer images i
 `ConsoleRequests` builds the operator console's HOVER and LAND Commands and matches flightlink's answer.
 
 The arbiter's grammar progress is shown when its status details carry a `grammar` entry of this shape:
-`{"sequence": ["okay"], "next": {"two": "land"}, "cooldown_s": 0.4}` (the gestures counted so far of a sequence
-that is half done, what each next gesture would do, and the cooldown left).
+`{"sequence": ["okay"], "next": {"two": "land"}, "cooldown_s": 0.4, "window_s": 1.2, "holding": {"label":
+"two", "held_s": 0.1, "hold_s": 0.4, "counted": false}, "rules": [["okay → two", "land"]]}` (the gestures counted
+so far of a sequence that is half done, what each next gesture would do, the cooldown and the sequence's window
+left, the gesture held now, and the rules of the arbiter's state); the times left count down between two
+status replies. A race track, when one is loaded, is drawn with its gates numbered in race order.
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ from common.messages import (
     ServiceStatus,
     Telemetry,
 )
+from common.track import Track
 
 STAGE = Service.DASHBOARD.value
 # The console's repeat rate while it waits for an answer, like `omnirace command`: each publication is fresh
@@ -51,6 +55,7 @@ OUTCOMES_KEPT = 8
 NOTES_KEPT = 6
 ANSWERS_KEPT = 6
 RATE_WINDOW_S = 3.0
+RATE_BASE_S = 0.9  # a service's rates span at least this long, however often its status is asked for
 SILENT_AFTER_S = 1.0  # a stream with nothing newer than this shows 0 Hz, not the rate it last had
 REFRESH_S = 1.0  # the longest a page goes without a state update
 ACK_TIMEOUT_S = 2.0  # an image the page never acknowledged (lost, a page asleep) stops holding the next back
@@ -114,15 +119,19 @@ class ServiceHealth:
     status_at: float = -math.inf
     rx_hz: float | None = None
     tx_hz: float | None = None
+    base: ServiceStatus | None = None  # the reply the rates are counted from, and when it came
+    base_at: float = -math.inf
 
     def on_status(self, status: ServiceStatus, now: float) -> None:
-        prev, prev_at = self.status, self.status_at
-        if prev is not None and prev.pid == status.pid and now > prev_at:
-            dt = now - prev_at
-            self.rx_hz = max(0.0, (status.received - prev.received) / dt)
-            self.tx_hz = max(0.0, (status.published - prev.published) / dt)
-        else:  # first reply, or a restarted process: no rate until the next one
+        base, base_at = self.base, self.base_at
+        if base is None or base.pid != status.pid:  # first reply, or a restarted process: no rate until later
             self.rx_hz = self.tx_hz = None
+            self.base, self.base_at = status, now
+        elif now - base_at >= RATE_BASE_S:
+            dt = now - base_at
+            self.rx_hz = max(0.0, (status.received - base.received) / dt)
+            self.tx_hz = max(0.0, (status.published - base.published) / dt)
+            self.base, self.base_at = status, now
         self.status, self.status_at = status, now
 
     @property
@@ -148,6 +157,19 @@ class ServiceHealth:
                        rx_hz=_r(self.rx_hz, 1), tx_hz=_r(self.tx_hz, 1), status_age_s=_r(now - self.status_at, 1),
                        summary=summary if isinstance(summary, str) else "")
         return out
+
+
+def track_view(track: Track) -> dict[str, Any]:
+    """A track's gates as the top-down view draws them: number (race order), centre and the two ends of the
+    opening (north, east), the direction of flight and the opening's size."""
+    gates = []
+    for i, g in enumerate(track.gates, start=1):
+        n, e, d = g.position_ned
+        half = g.across * g.width / 2.0
+        gates.append({"number": i, "centre": [_r(n, 2), _r(e, 2)], "down": _r(d, 2), "yaw_deg": _r(g.yaw_deg, 1),
+                      "width": _r(g.width, 2), "height": _r(g.height, 2),
+                      "ends": [[_r(n - half[0], 2), _r(e - half[1], 2)], [_r(n + half[0], 2), _r(e + half[1], 2)]]})
+    return {"name": track.name, "description": track.description, "gates": gates}
 
 
 def palm_overlay(hand: Hand) -> dict[str, Any] | None:
@@ -306,9 +328,10 @@ class DashboardState:
 
     def __init__(self, vehicle: str = "drone1", *, services: Iterable[str] = (),
                  trajectory_points: int = TRAJECTORY_POINTS, trajectory_step_m: float = TRAJECTORY_STEP_M,
-                 image_hz: float = IMAGE_HZ, console: ConsoleRequests | None = None,
+                 image_hz: float = IMAGE_HZ, console: ConsoleRequests | None = None, track: Track | None = None,
                  clock: Callable[[], float] = time.monotonic):
         self.vehicle = vehicle
+        self.track = None if track is None else track_view(track)
         self.clock = clock
         self.started = clock()
         self.version = 0  # rises with every change a page could see
@@ -441,6 +464,7 @@ class DashboardState:
                                      "command_id": c.command_id, "age_s": _r(now - at, 2)}
                          for src, (c, at) in self.commands.items()},
             "vehicle": self._vehicle_view(now),
+            "track": self.track,
             "services": [h.view(now) for h in self._services_in_order()],
             "console": self.console.view(),
         }
@@ -501,7 +525,17 @@ class DashboardState:
             if isinstance(v, str):
                 out[key] = v
         grammar = details.get("grammar")
-        out["grammar"] = jsonable(grammar) if isinstance(grammar, dict) else None
+        out["grammar"] = None
+        if isinstance(grammar, dict):
+            assert health is not None  # details come from its status
+            g = jsonable(grammar)
+            age = now - health.status_at
+            for key in ("cooldown_s", "window_s"):  # what is left now, not when the arbiter answered
+                left = g.get(key)
+                if isinstance(left, int | float) and not isinstance(left, bool):
+                    g[key] = _r(max(0.0, left - age), 2)
+            g["age_s"] = _r(age, 2)
+            out["grammar"] = g
         return out
 
     def _vehicle_view(self, now: float) -> dict[str, Any] | None:
@@ -541,6 +575,7 @@ class ClientFeed:
     image_at: float = -math.inf
     awaiting_ack: float | None = None  # when the unacknowledged image went
     cursor: int = 0  # trajectory points the page has
+    track_sent: bool = False  # the track, which never changes, goes with the first state only
     states_sent: int = 0
     images_sent: int = 0
 

@@ -22,11 +22,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from common.bus import BusConfig, Counters
+from common.bus import BusConfig, Counters, Subscription
 from common.config import ConfigError, load, option
+from common.imaging import ImageMaker
 from common.keys import PIPELINE, Service, Stream
-from common.messages import Action, ColorFormat, CommandSource, Frame, MessageError, ServiceStatus, decode
+from common.messages import Action, CommandSource, Frame, MessageError
 from common.service import ServiceContext, StartupError, run_service
+from common.track import Track, TrackError, builtin_tracks, load_track
 from services.dashboard.core import (
     COMMAND_RATE_HZ,
     COMMAND_TIMEOUT_S,
@@ -46,11 +48,9 @@ NAME = Service.DASHBOARD
 STATIC = Path(__file__).with_name("static")
 LOOPBACK_NAMES = frozenset({"localhost"})
 MAX_PAGE_MESSAGE = 4096  # bytes: the page sends acks and button presses, nothing larger
-# OpenCV's own guard, read when it is imported: a JPEG whose header claims more pixels (at the scale it is decoded
-# at) is refused before any allocation. A frame is decoded at the smallest scale that keeps it at least
-# --image-width wide, so a true one never needs more than MAX_IMAGE_WIDTH * 2 pixels across.
+# the widest image made for the page (common.imaging.ImageMaker refuses a JPEG claiming more pixels than twice
+# the width asked, squared, before decoding it)
 MAX_IMAGE_WIDTH = 1024
-MAX_DECODE_PIXELS = (2 * MAX_IMAGE_WIDTH) ** 2
 SECURITY_HEADERS = {
     # everything the page needs comes from this server: no CDN, no other origin, images from blobs it made
     "Content-Security-Policy": "default-src 'self'; img-src 'self' blob:; connect-src 'self'; "
@@ -75,9 +75,16 @@ class DashboardConfig:
     image_width: int = option(480, "camera images wider than this are downscaled to it (and re-encoded as JPEG)")
     image_quality: int = option(70, "JPEG quality of the images made for the page, 1-100")
     status_poll_s: float = option(1.0, "how often every service's status is asked for (its state, counters, rates)")
+    arbiter_poll_s: float = option(0.2, "how often the arbiter's status is asked for besides: the grammar's "
+                                        "progress (a half-done sequence, the cooldown) changes within a gesture's "
+                                        "hold, seconds")
+    track: str = option("", f"a race track whose gates are drawn on the trajectory: a shipped one "
+                            f"({', '.join(builtin_tracks())}) or a track TOML file (none: no gates)")
     trajectory_points: int = option(TRAJECTORY_POINTS, "top-down trajectory points kept (the oldest go first)")
     command_timeout_s: float = option(COMMAND_TIMEOUT_S, "a HOVER or LAND is repeated until flightlink answers, "
                                                          "at most this long, seconds")
+    nice: int = option(10, "scheduling niceness the dashboard runs at, 0-19: an observer yields the CPU to the "
+                           "flight's services on a busy machine (0: the same share as they)")
 
     def validate(self) -> None:
         if not self.host or any(c.isspace() for c in self.host):
@@ -94,14 +101,27 @@ class DashboardConfig:
             raise ConfigError(f"--image-quality {self.image_quality} must be between 1 and 100")
         if not 0.2 <= self.status_poll_s <= 60.0:
             raise ConfigError(f"--status-poll-s {self.status_poll_s} must be between 0.2 and 60 seconds")
+        if not 0.05 <= self.arbiter_poll_s <= 60.0:
+            raise ConfigError(f"--arbiter-poll-s {self.arbiter_poll_s} must be between 0.05 and 60 seconds")
+        self.load_track()
         if not 10 <= self.trajectory_points <= 100_000:
             raise ConfigError(f"--trajectory-points {self.trajectory_points} must be between 10 and 100000")
         if not 0.5 <= self.command_timeout_s <= 60.0:
             raise ConfigError(f"--command-timeout-s {self.command_timeout_s} must be between 0.5 and 60 seconds")
+        if not 0 <= self.nice <= 19:
+            raise ConfigError(f"--nice {self.nice} must be between 0 and 19")
 
     @property
     def loopback(self) -> bool:
         return is_loopback(self.host)
+
+    def load_track(self) -> Track | None:
+        if not self.track:
+            return None
+        try:
+            return load_track(self.track)
+        except TrackError as e:
+            raise ConfigError(f"--track: {e}") from None
 
 
 def is_loopback(host: str) -> bool:
@@ -116,71 +136,6 @@ def is_loopback(host: str) -> bool:
 
 # ---------------------------------------------------------------------------------------------------------
 # Camera images for the page
-
-
-class ImageMaker:
-    """A frame -> a JPEG for the page, no wider than `max_width`. A JPEG frame that is narrow enough goes as it is;
-    anything else is decoded (at a reduced scale where the decoder can), downscaled and re-encoded, which needs
-    OpenCV (the vision extra): without it only narrow JPEG frames are shown."""
-
-    def __init__(self, max_width: int, quality: int, log: logging.Logger):
-        self.max_width = max_width
-        self.quality = quality
-        self.log = log
-        self._cv2: Any = None
-        self._missing = False
-
-    def _opencv(self) -> Any:
-        if self._cv2 is None and not self._missing:
-            os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(MAX_DECODE_PIXELS))
-            try:
-                import cv2
-            except ImportError:
-                self._missing = True
-                self.log.warning("no OpenCV (install omnirace[vision]): only JPEG frames up to %d pixels wide are "
-                                 "shown", self.max_width)
-                return None
-            self._cv2 = cv2
-        return self._cv2
-
-    def make(self, frame: Frame) -> tuple[bytes, int, int] | None:
-        """(jpeg, width, height), or None when it cannot be made here. Raises `MessageError` for a JPEG frame
-        that does not decode (bad input, not a bug)."""
-        if frame.color_format is ColorFormat.JPEG and frame.width <= self.max_width and frame.jpeg is not None:
-            return bytes(frame.jpeg), frame.width, frame.height
-        cv2 = self._opencv()
-        if cv2 is None:
-            return None
-        import numpy as np
-
-        if frame.color_format is ColorFormat.JPEG:
-            # the decoder scales by 1/2, 1/4 or 1/8 as it decodes: the largest that stays at least max_width wide
-            scale, mode = next(((f, flag) for f, flag in ((8, cv2.IMREAD_REDUCED_COLOR_8),
-                                                          (4, cv2.IMREAD_REDUCED_COLOR_4),
-                                                          (2, cv2.IMREAD_REDUCED_COLOR_2))
-                                if frame.width // f >= self.max_width), (1, cv2.IMREAD_COLOR))
-            try:
-                img = cv2.imdecode(np.frombuffer(frame.jpeg, dtype=np.uint8), mode)
-            except cv2.error:  # OpenCV's pixel guard
-                img = None
-            if img is None:
-                raise MessageError("a JPEG frame that does not decode, or claims more pixels than a frame has")
-            expected = (-(-frame.height // scale), -(-frame.width // scale))
-            if img.shape[:2] != expected:
-                raise MessageError(f"a JPEG of {img.shape[1] * scale}x{img.shape[0] * scale} in a frame stating "
-                                   f"{frame.width}x{frame.height}")
-        elif frame.color is not None:
-            img = frame.color.numpy()
-        else:
-            return None
-        h, w = img.shape[:2]
-        if w > self.max_width:
-            nh = max(1, round(h * self.max_width / w))
-            img = cv2.resize(img, (self.max_width, nh), interpolation=cv2.INTER_AREA)
-        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, self.quality])
-        if not ok:
-            raise RuntimeError("JPEG encoding failed")
-        return buf.tobytes(), img.shape[1], img.shape[0]
 
 
 def pack_image(meta: dict[str, Any], jpeg: bytes) -> bytes:
@@ -389,6 +344,9 @@ class WebServer:
             with self.lock:
                 if feed.state_due(now, state.version):
                     view = state.view()
+                    if feed.track_sent:  # it never changes: once per page is enough
+                        del view["track"]
+                    feed.track_sent = True
                     points, cursor, reset = state.trajectory.since(feed.cursor)
                     view["type"] = "state"
                     view["trajectory"] = {"reset": reset, "points": points}
@@ -413,44 +371,22 @@ class WebServer:
 
 class FrameTap:
     """The frame stream, subscribed only while a page is open: every subscriber of raw frames costs the capture
-    service one more copy of each (tens of MB/s), which nobody should pay for a dashboard nobody looks at.
+    service one more copy of each (tens of MB/s), which nobody should pay for a dashboard nobody looks at."""
 
-    The runtime's subscriptions last as long as the service, so this one is declared on the Zenoh session itself,
-    latest-only like the runtime's, and fed through the transport's own receive path (decode, time checks, the
-    counters)."""
-
-    def __init__(self, session: Any, key: str, receive: Any, counters: Counters, log: logging.Logger):
-        self.session, self.key, self.receive = session, key, receive
-        self.counters, self.log = counters, log
+    def __init__(self, ctx: ServiceContext, on_frame: Any):
+        self.ctx, self.on_frame = ctx, on_frame
         self.lock = threading.Lock()
-        self.sub: Any = None
+        self.sub: Subscription | None = None
         self.subscribed = 0  # times a first page opened it
 
     def want(self, on: bool) -> None:
         with self.lock:
             if on and self.sub is None:
-                import zenoh
-
-                self.sub = self.session.declare_subscriber(self.key, zenoh.handlers.RingChannel(1))
+                self.sub = self.ctx.subscribe(Stream.FRAME, self.on_frame)
                 self.subscribed += 1
-                threading.Thread(target=self._worker, args=(self.sub,), name="sub-frame", daemon=True).start()
             elif not on and self.sub is not None:
                 sub, self.sub = self.sub, None
-                with contextlib.suppress(Exception):  # the session may be closing already
-                    sub.undeclare()
-
-    def _worker(self, sub: Any) -> None:
-        import zenoh
-
-        while True:
-            try:
-                sample = sub.handler.recv()
-            except zenoh.ZError:
-                return  # undeclared, or the session closed
-            except Exception as e:  # not a closed channel: count it and keep the stream
-                self.counters.error(self.log, f"receive on {self.key}", e)
-                continue
-            self.receive(sample.payload)
+                sub.close()
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -461,9 +397,12 @@ def setup(ctx: ServiceContext) -> None:
     cfg: DashboardConfig = ctx.cfg
     keys = ctx.keys
     lock = threading.Lock()
+    track = cfg.load_track()
     state = DashboardState(keys.vehicle, services=[s.value for s in PIPELINE],
                            trajectory_points=cfg.trajectory_points, image_hz=cfg.image_hz,
-                           console=ConsoleRequests(cfg.command_timeout_s))
+                           console=ConsoleRequests(cfg.command_timeout_s), track=track)
+    if track is not None:
+        ctx.log.info("track %s: %d gates drawn", track.name, len(track.gates))
     console_pub = ctx.publisher(Stream.COMMAND, CommandSource.CONSOLE)
     send_lock = threading.Lock()  # one console publication at a time, so their seqs go out in order
 
@@ -511,20 +450,13 @@ def setup(ctx: ServiceContext) -> None:
                     state.on_image(made[0], made[1], made[2], frame.header.seq)
         server.notify()
 
-    # Every service's status is asked for on its queryable, and frames are subscribed to only while a page is
-    # open: the runtime has no call for either (yet), so the Zenoh session is used directly; on a transport
-    # without one, frames are always subscribed and the health shows liveliness only.
-    session = getattr(getattr(ctx, "bus", None), "session", None)
-    if cfg.camera and session is not None:
-        tap.append(FrameTap(session, keys.stream(Stream.FRAME), ctx.bus.receiver(Stream.FRAME, on_frame),
-                            ctx.counters, ctx.log))
+    if cfg.camera:
+        tap.append(FrameTap(ctx, on_frame))
         ctx.on_stop(lambda: tap[0].want(False))
         with lock:
             watched = state.viewers > 0
         if watched:  # a page opened while the service was starting
             tap[0].want(True)
-    elif cfg.camera:
-        ctx.subscribe(Stream.FRAME, on_frame)
     ctx.subscribe(Stream.HAND, fed(state.on_hand))
     ctx.subscribe(Stream.GESTURE, fed(state.on_gesture))
     ctx.subscribe(Stream.COMMAND, fed(state.on_command))
@@ -538,24 +470,22 @@ def setup(ctx: ServiceContext) -> None:
     ctx.watch_alive([s.value for s in Service], on_alive)
 
     def poll_status() -> None:
-        # every status queryable at once; the replies come as they are made, the slowest bounded by the timeout
-        replies = session.get(keys.resolve("status/*"), timeout=max(0.2, cfg.status_poll_s * 0.8))
-        for reply in replies:
-            if reply.ok is None:
-                continue
-            try:
-                status = decode(reply.ok.payload.to_bytes(), ServiceStatus)
-            except MessageError as e:
-                ctx.counters.reject(ctx.log, str(reply.ok.key_expr), str(e))
-                continue
-            with lock:
+        # every status queryable at once, the slowest bounded by the timeout
+        statuses = ctx.query_statuses(timeout=max(0.2, cfg.status_poll_s * 0.8))
+        with lock:
+            for status in statuses:
                 state.on_status(status)
         server.notify()
 
-    if session is not None:
-        ctx.every(cfg.status_poll_s, poll_status, "status")
-    else:
-        ctx.log.warning("no Zenoh session under this runtime: service health from liveliness only")
+    def poll_arbiter() -> None:
+        status = ctx.query_status(Service.ARBITER, timeout=max(0.05, cfg.arbiter_poll_s * 0.8))
+        if status is not None:
+            with lock:
+                state.on_status(status)
+            server.notify()
+
+    ctx.every(cfg.status_poll_s, poll_status, "status")
+    ctx.every(cfg.arbiter_poll_s, poll_arbiter, "arbiter-status")
     ctx.every(1.0 / COMMAND_RATE_HZ, send_console, "console")
 
     def details() -> dict[str, Any]:
@@ -575,4 +505,16 @@ def main(argv: list[str] | None = None) -> int:
     cfg = load(DashboardConfig, argv, "omnirace dashboard",
                "The operator's live web page: the camera with the hand drawn over it, the gesture, the arbiter's "
                "state and demand, the vehicle, its trajectory and every service's health, with HOVER and LAND.")
+    if cfg.nice:
+        yield_cpu(cfg.nice)
     return run_service(NAME, cfg, cfg.bus, setup)
+
+
+def yield_cpu(nice: int) -> None:
+    """Lower this process's scheduling priority by `nice`. Linux's niceness is per thread and a new thread inherits
+    its maker's, so this runs before the bus's threads exist, and renices the few that imports started."""
+    level = os.nice(nice)
+    with contextlib.suppress(OSError):  # no /proc (not Linux): the calling thread and its children only
+        for task in Path("/proc/self/task").iterdir():
+            with contextlib.suppress(OSError, ValueError):  # a thread that ended meanwhile
+                os.setpriority(os.PRIO_PROCESS, int(task.name), level)

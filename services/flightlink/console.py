@@ -22,7 +22,7 @@ from collections.abc import Callable
 
 import msgspec
 
-from common.bus import Bus, BusConfig, Publisher, tool_session
+from common.bus import Bus, BusConfig, ConnectError, Publisher, tool_session
 from common.config import ConfigError, add_arguments, from_namespace
 from common.keys import Stream
 from common.messages import (
@@ -43,7 +43,8 @@ TELEMETRY_WAIT_S = 10.0
 
 def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--timeout", type=float, default=20.0, help="seconds to wait for the outcome (default 20)")
+    common.add_argument("--timeout", type=float, default=20.0,
+                        help="seconds to wait for the outcome, the wait for a --connect router included (default 20)")
     add_arguments(common, BusConfig)
     p = argparse.ArgumentParser(prog="omnirace command", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -176,14 +177,27 @@ def main(argv: list[str] | None = None) -> int:
         bus_cfg = from_namespace(BusConfig, ns)
     except ConfigError as e:
         p.exit(2, f"omnirace command: bad config: {e}\n")
+    if not ns.timeout > 0:
+        p.exit(2, "omnirace command: --timeout must be > 0\n")
     if ns.what == "takeoff" and ns.height < 0:
         p.exit(2, "omnirace command: --height must be >= 0\n")
     if ns.what == "velocity" and not ns.duration > 0:
         p.exit(2, "omnirace command: --for must be > 0\n")
     deadline = time.monotonic() + ns.timeout
-    with tool_session(bus_cfg) as session:
+    try:
+        return _send(ns, bus_cfg, deadline)
+    except ConnectError as e:
+        out(f"timeout: {e}")
+        return EXIT_TIMEOUT
+    except KeyboardInterrupt:
+        out("interrupted")
+        return 130
+
+
+def _send(ns: argparse.Namespace, bus_cfg: BusConfig, deadline: float) -> int:
+    with tool_session(bus_cfg, connect_timeout=ns.timeout) as session:
         console = Console(Bus(session, bus_cfg))
-        wait = max(0.0, min(ns.timeout, TELEMETRY_WAIT_S))
+        wait = max(0.0, min(deadline - time.monotonic(), TELEMETRY_WAIT_S))
         if not console.got_telemetry.wait(wait):
             out(f"timeout: no telemetry from flightlink within {wait:g} s on "
                 f"{bus_cfg.keys.stream(Stream.TELEMETRY)} (is flightlink running on this vehicle id and mesh?)")

@@ -461,7 +461,8 @@ class Controller:
         return Telemetry(
             header=_header(self.next_seq(), self.wall()), link=s.link, armed=s.armed, mode=s.mode,
             mode_number=s.mode_number, airborne=s.airborne, has_position=s.has_position,
-            position_ned=list(s.position_ned), velocity_ned=list(s.velocity_ned), attitude=list(s.attitude),
+            position_ned=list(s.position_ned), velocity_ned=list(s.velocity_ned), position_time=s.position_time,
+            attitude=list(s.attitude),
             battery_voltage=s.battery_voltage, battery_remaining=s.battery_remaining,
             heartbeat_age=s.heartbeat_age(now), status_text=s.status_text, following=following,
             outcomes=outcomes, control_epoch=epoch, interruption=interruption)

@@ -15,7 +15,8 @@ from common.messages import Action, Command, CommandSource, Setpoint
 from services.flightlink.setpoints import Limits, clamp_setpoint
 
 # a console source wins over these
-SOURCE_PRIORITY = {CommandSource.CONSOLE: 2, CommandSource.ARBITER: 1, CommandSource.GROUND_STATION: 0}
+SOURCE_PRIORITY = {CommandSource.CONSOLE: 3, CommandSource.RC: 2, CommandSource.ARBITER: 1,
+                   CommandSource.GROUND_STATION: 0}
 
 class Silence(enum.StrEnum):
     NONE = "none"

@@ -214,7 +214,7 @@ def setup(ctx: ServiceContext) -> None:
     fl.ap.start()
     ctx.subscribe(Stream.COMMAND, fl.on_command)
     # the arbiter is a service with a liveliness token (a console is a tool without one)
-    ctx.watch_alive([Service.ARBITER], fl.on_alive)
+    ctx.watch_alive([Service.ARBITER, Service.RC], fl.on_alive)
     ctx.status_details(fl.details)
     ctx.thread(lambda: fl.worker(fl.jobs[Queue.ACTIONS]), "actions")
     ctx.thread(lambda: fl.worker(fl.jobs[Queue.URGENT]), "urgent-actions")

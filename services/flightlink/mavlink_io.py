@@ -374,6 +374,7 @@ class MavlinkAutopilot:
                     threading.Thread(target=self._on_first_heartbeat, daemon=True).start()
             elif kind == "LOCAL_POSITION_NED":
                 s.position_ned = [m.x, m.y, m.z]
+                s.position_time = m.time_boot_ms / 1000.0
                 s.velocity_ned = [m.vx, m.vy, m.vz]
                 s.last_position = now
                 s.has_position = True

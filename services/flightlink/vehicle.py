@@ -22,6 +22,7 @@ class VehicleState:
     relative_alt: float = 0.0
     has_position: bool = False
     position_ned: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    position_time: float = -1.0  # the autopilot's time_boot of position_ned, seconds
     velocity_ned: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     attitude: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     home_ned: tuple[float, float, float] | None = None  # where it armed (envelope.track_home), None disarmed

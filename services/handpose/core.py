@@ -42,6 +42,10 @@ MIN_SIN_ANGLE = math.sin(math.radians(5.0))  # A, B, C within 5 degrees of a lin
 DEFAULT_PALM_LENGTH_M = 0.095  # wrist to middle-finger MCP of an adult hand; calibrate per operator
 DEFAULT_DEPTH_RADIUS_PX = 2  # a 5x5 window: a landmark's depth survives a hole or an edge pixel under it
 DEFAULT_MIN_CONFIDENCE = 0.5  # MediaPipe's own default for its palm detection, presence and tracking thresholds
+# Palm detection and hand presence of the service and `hand detect` (the gesture tools' photo evaluation asks for
+# less: tools/gesture.py). At 0.2 the service tracks hands half out of the frame and extrapolates their landmarks
+# beyond the image.
+DETECTION_CONFIDENCE = DEFAULT_MIN_CONFIDENCE
 
 
 @dataclass(frozen=True)

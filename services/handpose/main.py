@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import re
+import sys
 import threading
 import time
 from collections import deque
@@ -21,6 +24,7 @@ from services.handpose.core import (
     DEFAULT_DEPTH_RADIUS_PX,
     DEFAULT_MIN_CONFIDENCE,
     DEFAULT_PALM_LENGTH_M,
+    DETECTION_CONFIDENCE,
     Backend,
     LandmarkModel,
     OperatorHand,
@@ -51,8 +55,8 @@ class HandposeConfig:
                                                          "for the distance estimate without a depth camera")
     depth_window: int = option(DEFAULT_DEPTH_RADIUS_PX, "radius in pixels of the depth window whose non-zero "
                                                         "median is a landmark's depth")
-    min_detection_confidence: float = option(DEFAULT_MIN_CONFIDENCE, "MediaPipe palm detector threshold")
-    min_presence_confidence: float = option(DEFAULT_MIN_CONFIDENCE, "MediaPipe hand presence threshold")
+    min_detection_confidence: float = option(DETECTION_CONFIDENCE, "MediaPipe palm detector threshold")
+    min_presence_confidence: float = option(DETECTION_CONFIDENCE, "MediaPipe hand presence threshold")
     min_tracking_confidence: float = option(DEFAULT_MIN_CONFIDENCE, "MediaPipe tracking threshold (below it the "
                                                                     "detector runs again)")
     video_mode: bool = option(True, "track between frames (MediaPipe VIDEO mode); --no-video-mode detects every frame")
@@ -183,7 +187,36 @@ def setup(ctx: ServiceContext) -> None:
     ctx.subscribe(Stream.FRAME, on_frame)
 
 
+# what MediaPipe's and LiteRT's native code print on their own at every start: absl's INFO and WARNING lines,
+# TFLite's delegate notice and absl's note that it was never initialised (errors and fatal lines stay)
+NATIVE_NOISE = re.compile(r"^(?:[IW]\d{4} [\d:.]+\s+\d+ \S+:\d+\] |INFO: |WARNING: All log messages before absl)")
+
+
+def quiet_native_logs() -> None:
+    """Keep the native libraries' routine lines out of the service's output, which is our log.
+
+    These builds read no setting for them (absl is never initialised, GLOG_minloglevel and TF_CPP_MIN_LOG_LEVEL
+    are ignored) and write straight to file descriptor 2. So descriptor 2 becomes a pipe whose lines go on to
+    the real stderr unless they are that noise, while Python's own stderr (our log, tracebacks) keeps writing
+    to the real one directly, so that nothing of ours waits on the filter or is lost with it.
+    """
+    real = os.dup(2)
+    sys.stderr = open(real, "w", buffering=1, errors="backslashreplace", closefd=False)  # noqa: SIM115
+    read_end, write_end = os.pipe()
+    os.dup2(write_end, 2)
+    os.close(write_end)
+
+    def forward() -> None:
+        with open(read_end, "rb", buffering=0) as native:
+            for raw in native:
+                if not NATIVE_NOISE.match(raw.decode(errors="replace")):
+                    os.write(real, raw)
+
+    threading.Thread(target=forward, name="native stderr", daemon=True).start()
+
+
 def main(argv: list[str] | None = None) -> int:
+    quiet_native_logs()
     cfg = load(HandposeConfig, argv, "omnirace handpose",
                "Find the operator's hand in each frame (MediaPipe), estimate its 6-DoF palm pose and publish Hand.")
     return run_service(Service.HANDPOSE, cfg, cfg.bus, setup)

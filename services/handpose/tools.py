@@ -21,6 +21,7 @@ from common.messages import HandLandmark as L
 from common.messages import Intrinsics
 from services.handpose.core import (
     DEFAULT_PALM_LENGTH_M,
+    DETECTION_CONFIDENCE,
     HandDetection,
     OperatorHand,
     metric_landmarks,
@@ -49,6 +50,9 @@ def describe_hand(det: HandDetection, intr: Intrinsics, palm_length_m: float) ->
     return {
         "handedness": det.handedness.value,
         "score": round(det.score, 4),
+        # wrist to farthest landmark: the size the gesture classifier needs (`omnirace gesture classify` says
+        # when a hand is too small to classify)
+        "span_px": round(float(np.sqrt(((det.landmarks_px - det.landmarks_px[0]) ** 2).sum(axis=1)).max()), 1),
         "landmarks_px": _r(det.landmarks_px),
         "landmarks_m": _r(m.points_m) if m.valid.any() else None,
         "depth_source": m.source.value,
@@ -91,7 +95,13 @@ def detect_main(args: argparse.Namespace) -> int:
     if args.annotate is not None:
         args.annotate.mkdir(parents=True, exist_ok=True)
     failures = 0
-    with Landmarker(model, video=False, num_hands=args.num_hands) as lm:
+    try:
+        landmarker = Landmarker(model, video=False, num_hands=args.num_hands, min_detection_confidence=args.min_detection,
+                                min_presence_confidence=args.min_detection)
+    except RuntimeError as e:  # MediaPipe's word for a file that is not a model bundle
+        print(f"omnirace hand detect: {model}: not a hand landmarker model ({e})", file=sys.stderr)
+        return 1
+    with landmarker as lm:
         for path in args.images:
             img = cv2.imread(str(path), cv2.IMREAD_COLOR)
             if img is None:
@@ -127,6 +137,9 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--annotate", type=Path, metavar="DIR", help="write DIR/<stem>.png with landmarks and palm axes")
     d.add_argument("--hand-model", type=Path, metavar="PATH", help="hand_landmarker.task (default: the cache)")
     d.add_argument("--num-hands", type=int, default=2, help="hands to look for (default 2)")
+    d.add_argument("--min-detection", type=float, default=DETECTION_CONFIDENCE,
+                   help="MediaPipe palm detection and hand presence threshold, 0..1 (default "
+                        f"{DETECTION_CONFIDENCE}, the handpose service's and every gesture tool's)")
     d.add_argument("--operator-hand", type=OperatorHand, default=OperatorHand.MOST_CONFIDENT,
                    choices=list(OperatorHand), help="which hand goes to the top level (default most_confident)")
     d.add_argument("--hfov-deg", type=float, default=60.0, help="camera horizontal field of view (default 60)")
@@ -135,4 +148,6 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if not 1 <= args.num_hands <= 8:
         p.error("--num-hands must be between 1 and 8")
+    if not 0.0 <= args.min_detection <= 1.0:
+        p.error("--min-detection must be between 0 and 1")
     return detect_main(args)

@@ -39,6 +39,7 @@ from common.messages import (
     Telemetry,
     new_header,
 )
+from common.track import Gate, Track
 from services.arbiter.control import ControlMapping
 from services.capture.core import DEFAULT_HFOV_DEG, DEFAULT_SIZE
 from services.gesture.handmodel import (
@@ -52,7 +53,6 @@ from services.gesture.handmodel import (
 )
 from services.handpose.core import palm_rotation, pose_from_points
 from services.pilot.evaluate import GateCounter
-from services.pilot.track import Gate, Track
 
 log = logging.getLogger("omnirace.pilot.core")
 

@@ -3,7 +3,8 @@
 Starts sim, flightlink, arbiter, gesture and pilot as separate processes (`python -m services.<name>`) on a
 private embedded mesh (its own loopback ports, so it never meets a running `omnirace run`), watches Telemetry
 and Command while the virtual pilot flies, then stops everything and writes `report/`: metrics.json,
-report.md, trajectory_top.png, trajectory_3d.png, the trajectory CSV and every process's log.
+report.md, trajectory_top.png, trajectory_3d.png, the trajectory CSV, every process's log and the flight for
+Foxglove (flight.mcap, `omnirace export` of the recorded bus).
 `--link tcp:HOST:PORT` flies a real ArduPilot SITL instead of the simulator.
 """
 
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib
 import subprocess
 import sys
 import threading
@@ -27,9 +29,9 @@ from common.bus import Bus, BusConfig, find_free_port_base, open_session
 from common.keys import Stream
 from common.messages import Command, LinkState, Telemetry
 from common.process import STOP_TIMEOUT_S, ServiceProcess, service_env
+from common.track import Track, TrackError, builtin_tracks, load_track
 from services.pilot.evaluate import GateCounter, Trajectory, TrajectoryError, from_samples, load_csv
 from services.pilot.race import summary, write_report
-from services.pilot.track import Track, TrackError, builtin_tracks, load_track
 
 REPO = Path(__file__).resolve().parents[2]
 VEHICLE = "demo"
@@ -79,10 +81,10 @@ class Pipeline:
         # the demo's own embedded mesh, whatever the shell's environment points the services at
         self.env = service_env(BusConfig.of_this_user(vehicle=VEHICLE, port_base=port_base))
 
-    def start(self, name: str, *args: str) -> Child:
+    def start(self, name: str, *args: str, module: str | None = None) -> Child:
         path = self.logs / f"{name}.log"
         log = path.open("w")
-        child = Child(name, ServiceProcess(name, list(args), self.env, cwd=str(REPO), log=log), path, log)
+        child = Child(name, ServiceProcess(name, list(args), self.env, module, cwd=str(REPO), log=log), path, log)
         self.children.append(child)
         return child
 
@@ -124,9 +126,14 @@ class Watcher:
                 if first:
                     self.line(f"autopilot link {tele.link.value}")
                 return
-            t = tele.header.capture_time or time.time()
-            self.samples.append((t, list(tele.position_ned)))
-            x = self.counter.add(t, tele.position_ned)
+            # by the autopilot's own clock: flightlink also publishes Telemetry on every outcome, and publication
+            # times a millisecond apart would turn the same position's jitter into speeds
+            t = tele.position_time if tele.position_time >= 0 else tele.header.capture_time
+            if self.samples and t <= self.samples[-1][0]:
+                x = None  # this position again
+            else:
+                self.samples.append((t, list(tele.position_ned)))
+                x = self.counter.add(t, tele.position_ned)
         if first:
             self.line(f"autopilot link {tele.link.value}, mode {tele.mode}")
         if x is not None:
@@ -175,6 +182,22 @@ def trajectory_for_report(sim_csv: Path | None, watcher: Watcher, out: Path) -> 
     return from_samples(samples, str(path))
 
 
+def foxglove_file(recording: Path, out: Path, track: Track) -> None:
+    """The flight recorded, as `omnirace export` makes it for Foxglove (its channels beside the recorded ones, which
+    `omnirace replay` reads): an extra of the report, so a failure here is said and the recording kept."""
+    if not recording.is_file():
+        return
+    done = subprocess.run([sys.executable, "-m", "tools.cli", "export", str(recording), "--foxglove", str(out),
+                           "--track", str(Path(track.source).resolve()), "--overwrite"], cwd=REPO,
+                          capture_output=True, text=True)
+    if done.returncode == 0:
+        recording.unlink()
+        say(f"flight for Foxglove: {out} (open it with deploy/foxglove/layout.json)")
+    else:
+        reason = (done.stderr.strip().splitlines() or [f"exit code {done.returncode}"])[-1]
+        say(f"no Foxglove file ({reason}); the recording is {recording}")
+
+
 def parse_args(argv: list[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="omnirace demo", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -200,6 +223,13 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     ns = parse_args(sys.argv[1:] if argv is None else list(argv))
     try:
+        importlib.import_module("matplotlib")
+    except ModuleNotFoundError:
+        # said before the race, not after it, when the report's plots are drawn
+        sys.stderr.write("omnirace demo: needs matplotlib for the report: pip install 'omnirace[report]' (from the "
+                         "repository: pip install -e '.[report]')\n")
+        return 2
+    try:
         track = load_track(ns.track)
     except TrackError as e:
         sys.stderr.write(f"omnirace demo: {e}\n")
@@ -221,8 +251,11 @@ def main(argv: list[str] | None = None) -> int:
     watcher = Watcher(track, t0)
     interrupted = False
     outcome = ""
+    recording = (out / "flight.raw.mcap").resolve()
     try:
         with watching(cfg, watcher):
+            # the whole flight, for flight.mcap (Foxglove); the recorder is stopped last, after everything else
+            pipe.start("recorder", "record", "**", "--out", str(recording), module="tools.cli")
             if ns.link:
                 link = ns.link
                 say(f"flying the autopilot at {link}")
@@ -237,7 +270,8 @@ def main(argv: list[str] | None = None) -> int:
             pipe.start("pilot", "--track", str(Path(track.source).resolve()), "--speed", str(ns.speed), "--cruise",
                        str(ns.cruise), *model)
             if ns.dashboard:
-                pipe.start("dashboard", "--port", str(ns.dashboard_port))
+                pipe.start("dashboard", "--port", str(ns.dashboard_port), "--track",
+                           str(Path(track.source).resolve()))
                 say(f"dashboard: http://127.0.0.1:{ns.dashboard_port}/")
             say(f"started {', '.join(c.name for c in pipe.children)}; the virtual pilot arms, takes off and races")
             deadline = t0 + ns.timeout
@@ -275,6 +309,7 @@ def main(argv: list[str] | None = None) -> int:
             say("splits: " + ", ".join(f"{p['gate']}: {p['split_s']:.1f} s" for p in res.passes
                                        if p["split_s"] is not None))
         say(f"report written to {out}/ (metrics.json, report.md, trajectory_top.png, trajectory_3d.png)")
+    foxglove_file(recording, out / "flight.mcap", track)
     if outcome != "complete":
         sys.stderr.write(f"omnirace demo: {outcome}\n")
         return 130 if interrupted else 1

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from services.pilot.track import Gate, Track
+from common.track import Gate, Track
 
 DEFAULT_START_SPEED = 0.3  # m/s: above the drift of a hovering copter, below any deliberate flight
 

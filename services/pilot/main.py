@@ -16,9 +16,9 @@ from common.config import ConfigError, load, option
 from common.keys import Service, Stream
 from common.messages import Command, Gesture, GestureLabel, Handedness, Telemetry
 from common.service import ServiceContext, StartupError, run_service
+from common.track import TrackError, builtin_tracks, load_track
 from services.arbiter.control import ControlMapping
 from services.pilot.core import REST, SPEED_LABELS, HandSynth, Pilot, PilotParams, SteerParams, Step
-from services.pilot.track import TrackError, builtin_tracks, load_track
 
 NAME = Service.PILOT
 

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from common.track import Track, TrackError, load_track
 from services.pilot.evaluate import (
     DEFAULT_START_SPEED,
     RaceResult,
@@ -24,7 +25,6 @@ from services.pilot.evaluate import (
     from_samples,
     load_csv,
 )
-from services.pilot.track import Track, TrackError, load_track
 
 
 def load_trajectory(path: Path) -> Trajectory:

@@ -311,7 +311,9 @@ class SimEndpoint:
         return round(self.copter.param("MAV_GCS_SYSID"))
 
     def time_boot_ms(self) -> int:
-        return int((time.monotonic() - self.boot) * 1000) & 0xFFFFFFFF
+        # the time of the physics step the state comes from, as ArduPilot stamps a sample by when it was taken:
+        # stamped when sent instead, a late send under load would date an old position late
+        return int(max(0.0, self.copter.now - self.boot) * 1000) & 0xFFFFFFFF
 
     # --- receive
     def feed(self, data: bytes) -> None:

@@ -18,11 +18,20 @@ flightlink as OMNIRACE_* says (e.g. OMNIRACE_LANDMARK_MODEL=lite for the lite mo
 A run is several rounds of pipeline then baseline, each round with freshly started services; the ratio is the
 median of the rounds' ratios, so that a burst of load from outside (a shared machine) that lands on one half of
 one round does not decide it. The pooled medians are printed beside it.
+
+`--dashboard` asks another question: does the operator's dashboard, running with a page open, cost the pipeline
+anything? Each round then flies once and measures three windows: without the dashboard, with it and a page open
+(headless Chromium through Playwright when both are installed, else a WebSocket client that acknowledges each
+image as the page does), and without it again. The two windows without it give the round's noise; the ratio is
+the window with it over the two without, the median of the rounds'. No one-process baseline is run then.
 """
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
+import enum
+import importlib.util
 import itertools
 import json
 import logging
@@ -49,7 +58,7 @@ from common.process import ServiceStartError
 from common.stats import percentile, summary
 from tools.bench.flying import MavlinkTap, SetpointWrite, arm_and_take_off, enter_control
 from tools.bench.rig import BenchMesh, Rig
-from tools.options import parse
+from tools.options import needs, parse
 
 log = logging.getLogger("omnirace.bench.e2e")
 
@@ -181,6 +190,25 @@ def cpu_seconds(pid: int) -> float:
         return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
     except (OSError, ValueError, IndexError):
         return float("nan")
+
+
+def descendants(root: int) -> list[int]:
+    """The processes under `root`, children of children included (Linux /proc)."""
+    children: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue  # gone meanwhile
+        children.setdefault(ppid, []).append(int(entry.name))
+    out, todo = [], [root]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            out.append(child)
+            todo.append(child)
+    return out
 
 
 def rss_mb(pid: int) -> float:
@@ -584,6 +612,262 @@ def report(res: PipelineResult, base: Baseline | None, fps: float, base_load: fl
             "rss_mb": res.rss_mb, "cpu_share": res.cpu, "vehicle": res.vehicle, "load_pipeline": res.load, "load_baseline": base_load}
 
 
+# ---------------------------------------------------------------------------------------------------------
+# the dashboard's cost (--dashboard)
+
+
+class PageKind(enum.StrEnum):
+    """What holds the dashboard's page open during the window with it."""
+
+    AUTO = "auto"  # Chromium when it can be driven here, else the WebSocket client
+    CHROMIUM = "chromium"
+    WEBSOCKET = "websocket"
+
+
+CHROMIUM = Path("/usr/bin/chromium")  # Debian's chromium package; never a browser downloaded at run time
+CHROMIUM_ARGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run")
+PAGE_READY_S = 30.0  # the page must have drawn a camera image by then
+IMAGE_DRAWN = "() => Number(document.getElementById('camera').dataset.imageId) > 0"
+
+
+def chromium_missing() -> str:
+    """Why a headless Chromium cannot be driven here ("" when it can)."""
+    if not CHROMIUM.is_file():
+        return f"no Chromium at {CHROMIUM} (Debian's chromium package)"
+    if importlib.util.find_spec("playwright") is None:
+        return "no playwright package (pip install 'omnirace[test]')"
+    return ""
+
+
+class OpenPage:
+    """The dashboard's page at `url`, open while the block runs, on a thread of its own: a headless Chromium
+    (the real page: its script draws every image and state) or a WebSocket client that acknowledges each image
+    the moment it arrives, as the page does once it drew it. Entering returns once a camera image got there."""
+
+    def __init__(self, url: str, kind: PageKind):
+        if kind is PageKind.AUTO:
+            kind = PageKind.WEBSOCKET if chromium_missing() else PageKind.CHROMIUM
+        self.url, self.kind = url, kind
+        self.ready = threading.Event()
+        self.stop = threading.Event()
+        self.error = ""
+        self.thread = threading.Thread(target=self._run, name=f"page-{kind.value}", daemon=True)
+
+    def __enter__(self) -> OpenPage:
+        self.thread.start()
+        if not self.ready.wait(PAGE_READY_S) or self.error:
+            self.stop.set()
+            raise RuntimeError(f"the dashboard's page ({self.kind.value}) showed no camera image within "
+                               f"{PAGE_READY_S:g} s{': ' + self.error if self.error else ''}")
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop.set()
+        self.thread.join(15.0)
+        if self.error and exc[0] is None:
+            raise RuntimeError(f"the dashboard's page failed while it was measured: {self.error}")
+
+    def cpu_seconds(self) -> float:
+        """CPU time so far of the browser's processes and Playwright's driver (NaN for the WebSocket client,
+        which runs in this process)."""
+        if self.kind is not PageKind.CHROMIUM:
+            return float("nan")
+        total = 0.0
+        for pid in descendants(os.getpid()):
+            try:
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
+            except OSError:
+                continue
+            if b"chromium" in cmd or b"playwright" in cmd:
+                total += cpu_seconds(pid)
+        return total
+
+    def _run(self) -> None:
+        try:
+            if self.kind is PageKind.CHROMIUM:
+                self._chromium()
+            else:
+                asyncio.run(self._websocket())
+        except Exception as e:  # said by the measuring thread
+            self.error = f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+            self.ready.set()
+
+    def _chromium(self) -> None:
+        from playwright.sync_api import sync_playwright
+
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=list(CHROMIUM_ARGS))
+            try:
+                page = browser.new_page(viewport={"width": 1400, "height": 1000})
+                errors: list[str] = []
+                page.on("pageerror", lambda e: errors.append(str(e)))
+                page.goto(self.url)
+                page.wait_for_function(IMAGE_DRAWN, timeout=PAGE_READY_S * 1000)
+                self.ready.set()
+                while not self.stop.is_set():
+                    page.wait_for_timeout(250)  # Playwright reads the browser's messages meanwhile
+                if errors:
+                    raise RuntimeError(f"errors on the page: {errors[:3]}")
+            finally:
+                browser.close()
+
+    async def _websocket(self) -> None:
+        import aiohttp
+
+        async with aiohttp.ClientSession() as http, http.ws_connect(self.url + "ws") as ws:
+            while not self.stop.is_set():
+                try:
+                    msg = await ws.receive(timeout=0.25)
+                except TimeoutError:
+                    continue
+                if msg.type is aiohttp.WSMsgType.BINARY:
+                    await ws.send_str('{"type": "ack"}')
+                    self.ready.set()
+                elif msg.type in (aiohttp.WSMsgType.CLOSE, aiohttp.WSMsgType.CLOSED, aiohttp.WSMsgType.ERROR):
+                    raise RuntimeError("the dashboard closed the page's WebSocket")
+
+
+@dataclass
+class DashboardRound:
+    """One flight's three windows: without the dashboard, with it and a page open, without it again."""
+
+    before: list[float]  # glass-to-MAVLink, seconds
+    with_page: list[float]
+    after: list[float]
+    page: str = ""
+    images_per_s: float = float("nan")  # what the dashboard sent its page
+    states_per_s: float = float("nan")
+    dashboard_cpu: float = float("nan")  # share of one core
+    page_cpu: float = float("nan")  # the browser's, share of one core
+    load: tuple[float, float, float] = (float("nan"),) * 3  # the machine's, at the end of the round
+    traced_per_s: tuple[float, float, float] = (float("nan"),) * 3  # frames traced to the wire, each window
+
+
+def _median(values: list[float]) -> float:
+    return statistics.median(values) if values else float("nan")
+
+
+def dashboard_figures(rounds: list[DashboardRound]) -> dict[str, Any]:
+    """The verdict of `--dashboard` runs: per round, the window with the page over the two without (pooled) and
+    the second window without over the first (the round's noise); the medians of both over the rounds, and
+    whether the dashboard's effect stays within the largest deviation the windows without it showed."""
+    ratios, noise = [], []
+    for r in rounds:
+        off = _median(r.before + r.after)
+        ratios.append(_median(r.with_page) / off if off > 0 else float("nan"))
+        first = _median(r.before)
+        noise.append(_median(r.after) / first if first > 0 else float("nan"))
+    finite = [x for x in ratios if math.isfinite(x)]
+    finite_noise = [x for x in noise if math.isfinite(x)]
+    ratio = statistics.median(finite) if finite else float("nan")
+    spread = max((abs(x - 1.0) for x in finite_noise), default=float("nan"))
+    without = summary_ms([v for r in rounds for v in r.before + r.after])
+    with_page = summary_ms([v for r in rounds for v in r.with_page])
+    pooled = with_page["median"] / without["median"] if with_page.get("n") and without.get("n") else float("nan")
+    return {"rounds": len(rounds), "without_ms": without, "with_page_ms": with_page, "round_ratios": ratios,
+            "ratio_median": ratio, "ratio_pooled": pooled, "noise_ratios": noise, "noise_max_deviation": spread,
+            "within_noise": math.isfinite(ratio) and math.isfinite(spread) and abs(ratio - 1.0) <= spread,
+            "pages": sorted({r.page for r in rounds}),
+            "images_per_s": [r.images_per_s for r in rounds], "states_per_s": [r.states_per_s for r in rounds],
+            "dashboard_cpu_share": [r.dashboard_cpu for r in rounds], "page_cpu_share": [r.page_cpu for r in rounds],
+            "load": [list(r.load) for r in rounds],
+            "traced_per_s": [list(r.traced_per_s) for r in rounds]}
+
+
+def _glass(res: PipelineResult) -> list[float]:
+    return [t.written - t.capture for t in res.traces]
+
+
+def _sent(rig: Rig) -> tuple[float, int, int]:
+    st = rig.status(Service.DASHBOARD)
+    if st is None:
+        raise RuntimeError("the dashboard gave no status")
+    return time.monotonic(), int(st.details.get("images_sent", 0)), int(st.details.get("states_sent", 0))
+
+
+def dashboard_round(frames_dir: Path, fps: float, seconds: float, min_confidence: float, page: PageKind,
+                    say=say) -> DashboardRound:
+    with pipeline(frames_dir, fps, min_confidence, say=say) as (rig, _op, watch):
+        say(f"without the dashboard: measuring {seconds:g} s ...")
+        before = measure(rig, watch, seconds, say=say)
+        dash = rig.start(Service.DASHBOARD, "--port", "0")
+        st = rig.status(Service.DASHBOARD)
+        url = st.details.get("url", "") if st is not None else ""
+        if not url:
+            raise RuntimeError("the dashboard did not say its address")
+        with OpenPage(url, page) as open_page:
+            say(f"with the dashboard at {url} and a page open ({open_page.kind.value}): measuring {seconds:g} s ...")
+            t0, images0, states0 = _sent(rig)
+            cpu0, page0 = cpu_seconds(dash.proc.pid), open_page.cpu_seconds()
+            during = measure(rig, watch, seconds, say=say)
+            t1, images1, states1 = _sent(rig)
+            cpu = (cpu_seconds(dash.proc.pid) - cpu0) / (t1 - t0)
+            page_cpu = (open_page.cpu_seconds() - page0) / (t1 - t0)
+        dash.terminate()
+        del rig.procs[Service.DASHBOARD]
+        say(f"without the dashboard again: measuring {seconds:g} s ...")
+        after = measure(rig, watch, seconds, say=say)
+    traced = tuple(len({t.capture for t in res.traces}) / res.seconds for res in (before, during, after))
+    return DashboardRound(_glass(before), _glass(during), _glass(after), open_page.kind.value,
+                          (images1 - images0) / (t1 - t0), (states1 - states0) / (t1 - t0), cpu, page_cpu,
+                          os.getloadavg(), traced)  # type: ignore[arg-type]
+
+
+def report_dashboard(figs: dict[str, Any], fps: float, seconds: float, load_start: tuple[float, ...],
+                     say=say) -> None:
+    def listed(values: list[float], digits: int = 2) -> str:
+        return ", ".join(f"{v:.{digits}f}" for v in values)
+
+    say("")
+    n = figs["rounds"]
+    say(f"omnirace bench e2e --dashboard: {n} round{'s' if n != 1 else ''} at {fps:g} fps, each a flight with three "
+        f"{seconds:g} s windows (without, with the dashboard and a page open, without again)")
+    say(f"  page: {', '.join(figs['pages'])}")
+    say("  frames traced to a set-point on the wire, per second (without, with, without): "
+        + "; ".join(" ".join(f"{v:.1f}" for v in r) for r in figs["traced_per_s"]))
+    say(f"  glass-to-MAVLink without the dashboard   {fmt(figs['without_ms'])}")
+    say(f"  glass-to-MAVLink with it and a page      {fmt(figs['with_page_ms'])}")
+    say(f"  ratio with / without at the median       {figs['ratio_median']:.3f}x, the median of the rounds' "
+        f"({listed(figs['round_ratios'], 3)}); pooled medians {figs['ratio_pooled']:.3f}x")
+    say(f"  noise: each round's second window without over its first: {listed(figs['noise_ratios'], 3)} "
+        f"(largest deviation {100 * figs['noise_max_deviation']:.1f} %)")
+    browser = [c for c in figs["page_cpu_share"] if math.isfinite(c)]
+    say(f"  the page got {listed(figs['images_per_s'], 1)} images/s and {listed(figs['states_per_s'], 1)} "
+        f"states/s; the dashboard used {', '.join(f'{100 * c:.0f}%' for c in figs['dashboard_cpu_share'])} of "
+        "one core" + (f", the browser {', '.join(f'{100 * c:.0f}%' for c in browser)}" if browser else ""))
+    loads = "; ".join(" ".join(f"{v:.2f}" for v in la) for la in figs["load"])
+    say(f"  machine: {os.cpu_count()} cores, load average (1, 5, 15 min) {' '.join(f'{v:.2f}' for v in load_start)} "
+        f"at the start, after each round {loads} (other processes share these cores)")
+    verdict = "within" if figs["within_noise"] else "NOT within"
+    say(f"  verdict: the dashboard's effect ({100 * (figs['ratio_median'] - 1):+.1f} %) is {verdict} the noise "
+        f"of the runs without it ({100 * figs['noise_max_deviation']:.1f} %)")
+
+
+def run_dashboard(frames: Path, ns: Any) -> int:
+    load_start = os.getloadavg()
+    rounds: list[DashboardRound] = []
+    failure = ""
+    try:
+        for r in range(ns.rounds):
+            say(f"round {r + 1} of {ns.rounds}")
+            rounds.append(dashboard_round(frames, ns.fps, ns.seconds, ns.min_confidence, ns.page))
+    except (AssertionError, ServiceStartError) as e:
+        failure = f"the pipeline did not fly: {e}"
+    except RuntimeError as e:  # the dashboard or its page
+        failure = str(e)
+    if rounds:  # the rounds measured are reported even when a later one failed
+        figs = dashboard_figures(rounds)
+        report_dashboard(figs, ns.fps, ns.seconds, load_start)
+        if ns.json is not None:
+            ns.json.write_text(json.dumps({"fps": ns.fps, "seconds": ns.seconds, "failure": failure, **figs},
+                                          indent=2, default=str))
+    if failure:
+        sys.stderr.write(f"omnirace bench e2e: round {len(rounds) + 1} of {ns.rounds}: {failure}\n")
+        return 1
+    return 0
+
+
 @dataclass(frozen=True)
 class E2eConfig:
     video: Path = option(DEFAULT_VIDEO, "a video with one hand")
@@ -594,6 +878,11 @@ class E2eConfig:
     min_confidence: float = option(0.5, "gesture threshold and grammar min_confidence for the run (the shipped 0.8 "
                                         "hovers on the videos' hand with the current model)")
     no_baseline: bool = option(False, "skip the single-process baseline")
+    dashboard: bool = option(False, "measure the dashboard's cost instead of the one-process baseline: each round "
+                                    "flies once, without the dashboard, with it and a page open, without it again")
+    page: PageKind = option(PageKind.AUTO, "with --dashboard, what opens the page: headless Chromium (Debian's, "
+                                           "through Playwright), a WebSocket client that acknowledges images as "
+                                           "the page does, or auto (Chromium when it can be driven here)")
     json: Path | None = option(None, "also write the figures to this JSON file")
 
     def validate(self) -> None:
@@ -601,6 +890,10 @@ class E2eConfig:
             raise ConfigError(f"--video {self.video}: no such file")
         if not 1 <= self.fps <= 120 or self.seconds <= 0 or not 1 <= self.rounds <= 20:
             raise ConfigError("--fps must be 1..120, --seconds positive and --rounds 1..20")
+        if self.dashboard and importlib.util.find_spec("aiohttp") is None:
+            raise ConfigError(f"--dashboard {needs('aiohttp')}")
+        if self.dashboard and self.page is PageKind.CHROMIUM and chromium_missing():
+            raise ConfigError(f"--page chromium: {chromium_missing()}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -611,6 +904,8 @@ def main(argv: list[str] | None = None) -> int:
         frames.mkdir()
         n = extract_frames(ns.video, frames)
         say(f"{n} frames of {ns.video.name}")
+        if ns.dashboard:
+            return run_dashboard(frames, ns)
         parts: list[tuple[PipelineResult, Baseline | None]] = []
         base_load = float("nan")
         try:

@@ -17,9 +17,9 @@ import numpy as np
 from common.config import ConfigError, option
 from common.messages import LinkState, Telemetry, encode, new_header
 from common.stats import summary
+from common.track import load_track
 from services.pilot.core import HandSynth, Pilot, Step
 from services.pilot.main import practise
-from services.pilot.track import load_track
 from tools.options import parse
 
 

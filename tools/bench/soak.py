@@ -4,7 +4,7 @@ The same rig as `omnirace bench e2e` (six processes, the copter flown into CONTR
 flying it, looped). Every few seconds the resident memory of each service is read from /proc; the glass-to-
 MAVLink latency is kept per minute. A queue anywhere shows as latency that grows from one minute to the next
 and as frames reaching the set-points at a lower rate than they are captured; a leak as memory that grows.
-Targets (issue 8): growth under 20 MB per service over 10 minutes, no queue growth.
+Targets: growth under 20 MB per service over 10 minutes, no queue growth.
 """
 
 from __future__ import annotations

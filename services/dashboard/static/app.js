@@ -19,7 +19,11 @@ let lastStateAt = 0;
 let image = null; // the latest camera image, an ImageBitmap
 let imageMeta = null;
 let trajectory = [];
+let track = null; // the race track's gates, sent with the first state only
 let drawPending = false;
+let cameraDirty = true, trajectoryDirty = true; // a canvas is redrawn only when what it shows changed
+let drawnHand = null, drawnPosition = null;
+const listKeys = new Map(); // what each list shows now: rebuilt only when that changes
 let reply = null; // the server's immediate answer to the last button press
 
 function text(id, value) {
@@ -27,6 +31,15 @@ function text(id, value) {
   const t = value === null || value === undefined || value === "" ? "—" : String(value);
   if (el.textContent !== t) el.textContent = t;
   return el;
+}
+
+// Unchanged text and classes are left alone: writing them again would cost the page a layout for nothing.
+function setText(el, t) {
+  if (el.textContent !== t) el.textContent = t;
+}
+
+function setClass(el, c) {
+  if (el.className !== c) el.className = c;
 }
 
 function fmt(v, digits, unit) {
@@ -71,6 +84,7 @@ async function onImage(buf) {
     if (image) image.close();
     image = bitmap;
     imageMeta = meta;
+    cameraDirty = true;
     scheduleDraw();
   } finally {
     send({ type: "ack", id: meta.id }); // the next image may come
@@ -80,16 +94,34 @@ async function onImage(buf) {
 function onState(s) {
   state = s;
   lastStateAt = performance.now();
-  if (s.trajectory.reset) trajectory = [];
+  if ("track" in s) { track = s.track; trajectoryDirty = true; }
+  if (s.trajectory.reset) { trajectory = []; trajectoryDirty = true; }
   for (const p of s.trajectory.points) trajectory.push(p);
+  if (s.trajectory.points.length) trajectoryDirty = true;
+  const position = s.vehicle && s.vehicle.position_ned ? s.vehicle.position_ned.join(",") : null;
+  if (position !== drawnPosition) { drawnPosition = position; trajectoryDirty = true; }
+  const hand = s.hand ? `${s.hand.seq},${s.hand.detected}` : null;
+  if (hand !== drawnHand) { drawnHand = hand; cameraDirty = true; }
   render();
   scheduleDraw();
 }
 
 function scheduleDraw() {
-  if (drawPending) return;
+  if (drawPending || !(cameraDirty || trajectoryDirty)) return;
   drawPending = true;
-  requestAnimationFrame(() => { drawPending = false; drawCamera(); drawTrajectory(); });
+  requestAnimationFrame(() => {
+    drawPending = false;
+    if (cameraDirty) { cameraDirty = false; drawCamera(); }
+    if (trajectoryDirty) { trajectoryDirty = false; drawTrajectory(); }
+  });
+}
+
+// A list's items, rebuilt only when they changed: most states change none of them.
+function setList(id, items, make) {
+  const key = JSON.stringify(items);
+  if (listKeys.get(id) === key) return;
+  listKeys.set(id, key);
+  $(id).replaceChildren(...items.map(make));
 }
 
 // ---------------------------------------------------------------------------------------------------------
@@ -125,12 +157,11 @@ function renderGesture(g) {
   $("gesture-bar").style.width = `${Math.round(100 * g.confidence)}%`;
   text("gesture-confidence", fmt(g.confidence, 2));
   text("gesture-hand", g.handedness);
-  const list = $("gesture-probs");
-  list.replaceChildren(...g.probabilities.slice(0, 4).map(([k, v]) => {
+  setList("gesture-probs", g.probabilities.slice(0, 4).map(([k, v]) => `${k} ${fmt(v, 2)}`), (t) => {
     const li = document.createElement("li");
-    li.textContent = `${k} ${fmt(v, 2)}`;
+    li.textContent = t;
     return li;
-  }));
+  });
 }
 
 function renderArbiter(a) {
@@ -143,19 +174,37 @@ function renderArbiter(a) {
   text("arbiter-pending", a.action && a.action !== "none" ? `${a.action} #${a.command_id}` : (a.pending_action || null));
   text("arbiter-last-action", a.last_action ? `${a.last_action}${a.last_action_why ? " (" + a.last_action_why + ")" : ""}` : null);
   text("arbiter-refusal", a.last_refusal ? `${a.last_refusal.action}: ${a.last_refusal.message}` : null);
-  const g = a.grammar;
-  text("arbiter-grammar", g ? [
-    g.sequence && g.sequence.length ? `${g.sequence.join(" → ")} → …` : "none started",
-    g.next ? "next: " + Object.entries(g.next).map(([k, v]) => `${k} = ${v}`).join(", ") : "",
-    g.cooldown_s ? `cooldown ${fmt(g.cooldown_s, 1, "s")}` : "",
-  ].filter(Boolean).join(" · ") : "not reported by the arbiter");
+  renderGrammar(a.grammar);
   renderDemand(a.demand);
-  const notes = $("arbiter-notes");
-  notes.replaceChildren(...a.notes.map((n) => {
+  setList("arbiter-notes", a.notes.map((n) => `${clock(n.at)} ${n.state}: ${n.note || "—"}`), (t) => {
     const li = document.createElement("li");
-    li.textContent = `${clock(n.at)} ${n.state}: ${n.note || "—"}`;
+    li.textContent = t;
     return li;
-  }));
+  });
+}
+
+function renderGrammar(g) {
+  const seq = $("arbiter-grammar");
+  if (!g) {
+    text("arbiter-grammar", "not reported by the arbiter");
+    text("arbiter-next", null);
+    text("arbiter-cooldown", null);
+    text("arbiter-holding", null);
+    return;
+  }
+  const started = g.sequence && g.sequence.length > 0;
+  text("arbiter-grammar", started
+    ? `${g.sequence.join(" → ")} → …${g.window_s !== null && g.window_s !== undefined ? " (" + fmt(g.window_s, 1, "s") + " left)" : ""}`
+    : "none started");
+  seq.dataset.sequence = (g.sequence || []).join(" ");
+  const next = Object.entries(g.next || {});
+  const nextEl = text("arbiter-next", next.length ? next.map(([k, v]) => `${k}: ${v}`).join(" · ")
+    : (g.rules && g.rules.length ? "start: " + g.rules.map(([q, v]) => `${q} = ${v}`).join(" · ") : "nothing in this state"));
+  nextEl.dataset.next = JSON.stringify(Object.fromEntries(next));
+  const cool = text("arbiter-cooldown", g.cooldown_s > 0 ? `${fmt(g.cooldown_s, 1, "s")}: gestures ignored` : "none");
+  setClass(cool, g.cooldown_s > 0 ? "warn" : "");
+  const h = g.holding;
+  text("arbiter-holding", h ? (h.counted ? `${h.label} counted` : `${h.label} ${fmt(h.held_s, 1)} of ${fmt(h.hold_s, 1, "s")}`) : null);
 }
 
 function renderDemand(d) {
@@ -186,7 +235,7 @@ function renderDemand(d) {
 
 function renderVehicle(v) {
   if (!v) { text("vehicle-link", "no telemetry"); return; }
-  text("vehicle-link", v.link).className = v.link === "connected" ? "ok" : "bad";
+  setClass(text("vehicle-link", v.link), v.link === "connected" ? "ok" : "bad");
   text("vehicle-mode", v.mode);
   text("vehicle-armed", `${v.armed ? "armed" : "disarmed"}, ${v.airborne ? "flying" : "on the ground"}`);
   const alt = text("altitude", v.altitude_m !== null ? fmt(v.altitude_m, 2, "m") : "no position");
@@ -198,12 +247,13 @@ function renderVehicle(v) {
   text("vehicle-following", v.following);
   text("vehicle-interruption", v.interruption);
   text("vehicle-status-text", v.status_text);
-  $("outcomes").replaceChildren(...v.outcomes.map((o) => {
-    const li = document.createElement("li");
-    li.className = o.ok ? "ok" : "bad";
-    li.textContent = `${clock(o.at)} ${o.source} ${o.action} #${o.command_id}: ${o.message}`;
-    return li;
-  }));
+  setList("outcomes", v.outcomes.map((o) => [o.ok, `${clock(o.at)} ${o.source} ${o.action} #${o.command_id}: ${o.message}`]),
+    ([ok, t]) => {
+      const li = document.createElement("li");
+      li.className = ok ? "ok" : "bad";
+      li.textContent = t;
+      return li;
+    });
 }
 
 function renderServices(list) {
@@ -223,16 +273,16 @@ function renderServices(list) {
       card.querySelector(".name").textContent = s.name;
       box.appendChild(card);
     }
-    card.className = `svc h-${s.health}`;
-    card.dataset.health = s.health;
+    setClass(card, `svc h-${s.health}`);
+    if (card.dataset.health !== s.health) card.dataset.health = s.health;
     const health = s.health === "gone" ? `GONE${s.since_s !== null ? " " + fmt(s.since_s, 1, "s") + " ago" : ""}`
       : s.health === "absent" ? "not running" : `${s.state || "alive"}${s.uptime_s ? ", up " + fmt(s.uptime_s, 0, "s") : ""}`;
-    card.querySelector(".health").textContent = health + (s.summary ? ` · ${s.summary}` : "");
-    card.querySelector(".counts").textContent = s.received !== undefined
-      ? `in ${s.received} · out ${s.published} · rejected ${s.rejected} · errors ${s.errors}` : "";
-    card.querySelector(".rates").textContent = s.rx_hz !== undefined && s.rx_hz !== null
-      ? `${fmt(s.rx_hz, 1)} in/s · ${fmt(s.tx_hz, 1)} out/s` : "";
-    card.querySelector(".err").textContent = s.last_error || "";
+    setText(card.querySelector(".health"), health + (s.summary ? ` · ${s.summary}` : ""));
+    setText(card.querySelector(".counts"), s.received !== undefined
+      ? `in ${s.received} · out ${s.published} · rejected ${s.rejected} · errors ${s.errors}` : "");
+    setText(card.querySelector(".rates"), s.rx_hz !== undefined && s.rx_hz !== null
+      ? `${fmt(s.rx_hz, 1)} in/s · ${fmt(s.tx_hz, 1)} out/s` : "");
+    setText(card.querySelector(".err"), s.last_error || "");
   }
   for (const card of [...box.children]) if (!seen.has(card.id.slice(4))) card.remove();
 }
@@ -241,30 +291,31 @@ function renderConsole() {
   if (!state) return;
   const c = state.console;
   const el = $("console-answer");
-  el.classList.remove("ok", "bad");
+  const set = (what, t, cls, commandId) => {
+    if (el.dataset.state !== what) el.dataset.state = what;
+    if (commandId !== undefined && el.dataset.commandId !== String(commandId)) el.dataset.commandId = commandId;
+    setText(el, t);
+    setClass(el, cls ? `answer ${cls}` : "answer");
+  };
   if (c.pending) {
-    el.dataset.state = "waiting";
-    el.dataset.commandId = c.pending.command_id;
-    el.textContent = `${c.pending.action.toUpperCase()} #${c.pending.command_id}: waiting for flightlink (${fmt(c.pending.waiting_s, 1, "s")})`;
+    set("waiting", `${c.pending.action.toUpperCase()} #${c.pending.command_id}: waiting for flightlink ` +
+      `(${fmt(c.pending.waiting_s, 1, "s")})`, "", c.pending.command_id);
   } else if (reply && !reply.ok) {
-    el.dataset.state = "refused";
-    el.textContent = reply.message;
-    el.classList.add("bad");
+    set("refused", reply.message, "bad");
   } else if (c.answers.length) {
     const a = c.answers[0];
-    el.dataset.state = "answered";
-    el.dataset.commandId = a.command_id;
-    el.dataset.ok = a.ok;
-    el.classList.add(a.ok ? "ok" : "bad");
-    el.textContent = `${a.action.toUpperCase()} #${a.command_id}: ${a.ok ? "ok" : "REFUSED"}: ${a.message}`;
+    if (el.dataset.ok !== String(a.ok)) el.dataset.ok = a.ok;
+    set("answered", `${a.action.toUpperCase()} #${a.command_id}: ${a.ok ? "ok" : "REFUSED"}: ${a.message}`,
+      a.ok ? "ok" : "bad", a.command_id);
   }
   $("hover-btn").disabled = $("land-btn").disabled = !!c.pending;
-  $("console-answers").replaceChildren(...c.answers.slice(1).map((a) => {
-    const li = document.createElement("li");
-    li.className = a.ok ? "ok" : "bad";
-    li.textContent = `${clock(a.at)} ${a.action} #${a.command_id}: ${a.message}`;
-    return li;
-  }));
+  setList("console-answers", c.answers.slice(1).map((a) => [a.ok, `${clock(a.at)} ${a.action} #${a.command_id}: ${a.message}`]),
+    ([ok, t]) => {
+      const li = document.createElement("li");
+      li.className = ok ? "ok" : "bad";
+      li.textContent = t;
+      return li;
+    });
 }
 
 function clock(t) {
@@ -330,7 +381,9 @@ function drawTrajectory() {
   ctx.fillRect(0, 0, cv.width, cv.height);
   const v = state ? state.vehicle : null;
   const here = v && v.position_ned ? [v.position_ned[0], v.position_ned[1]] : null;
-  const pts = here ? trajectory.concat([here]) : trajectory;
+  const gates = track ? track.gates : [];
+  let pts = here ? trajectory.concat([here]) : trajectory;
+  for (const g of gates) pts = pts.concat(g.ends);
   let minN = -2, maxN = 2, minE = -2, maxE = 2;
   for (const [n, e] of pts) {
     minN = Math.min(minN, n); maxN = Math.max(maxN, n); minE = Math.min(minE, e); maxE = Math.max(maxE, e);
@@ -352,6 +405,7 @@ function drawTrajectory() {
   const [hx, hy] = xy(0, 0);
   ctx.fillStyle = "#8a93a3";
   ctx.fillRect(hx - 4, hy - 4, 8, 8); // home
+  drawGates(ctx, gates, xy, scale);
   if (trajectory.length > 1) {
     ctx.strokeStyle = "#4c9aff";
     ctx.lineWidth = 2;
@@ -365,7 +419,34 @@ function drawTrajectory() {
     ctx.beginPath(); ctx.arc(x, y, 6, 0, 2 * Math.PI); ctx.fill();
   }
   cv.dataset.points = trajectory.length;
-  text("trajectory-info", `${trajectory.length} points, grid ${step} m` + (here ? `, at N ${here[0].toFixed(1)} E ${here[1].toFixed(1)} m` : ""));
+  cv.dataset.gates = gates.length;
+  text("trajectory-info", (track ? `track ${track.name}, ${gates.length} gates · ` : "no track · ") +
+    `${trajectory.length} points, grid ${step} m` + (here ? `, at N ${here[0].toFixed(1)} E ${here[1].toFixed(1)} m` : ""));
+}
+
+// Each gate: its opening as a bar across the direction of flight, a tick showing that direction, its number.
+function drawGates(ctx, gates, xy, scale) {
+  ctx.lineCap = "round";
+  for (const g of gates) {
+    const [x1, y1] = xy(g.ends[0][0], g.ends[0][1]), [x2, y2] = xy(g.ends[1][0], g.ends[1][1]);
+    ctx.strokeStyle = "#e0a526";
+    ctx.lineWidth = 4;
+    ctx.beginPath(); ctx.moveTo(x1, y1); ctx.lineTo(x2, y2); ctx.stroke();
+    const [cx, cy] = xy(g.centre[0], g.centre[1]);
+    const yaw = g.yaw_deg * Math.PI / 180, len = Math.max(8, 0.6 * scale);
+    ctx.lineWidth = 2;
+    ctx.beginPath(); ctx.moveTo(cx, cy); ctx.lineTo(cx + Math.sin(yaw) * len, cy - Math.cos(yaw) * len); ctx.stroke();
+    // the number just beyond the opening's left end, clear of the path flown through it
+    const dx = x1 - x2, dy = y1 - y2, d = Math.hypot(dx, dy) || 1;
+    ctx.fillStyle = "#ffffff";
+    ctx.font = "bold 13px sans-serif";
+    ctx.textAlign = "center";
+    ctx.textBaseline = "middle";
+    ctx.fillText(String(g.number), x1 + dx / d * 11, y1 + dy / d * 11);
+  }
+  ctx.textAlign = "start";
+  ctx.textBaseline = "alphabetic";
+  ctx.lineCap = "butt";
 }
 
 // ---------------------------------------------------------------------------------------------------------

@@ -1,7 +1,9 @@
 """Race tracks: gates with a position (NED metres from the take-off point), a yaw and an opening.
 
-A track is a TOML file with a `[[gate]]` table per gate, in race order (see `tracks/paper.toml`). The tracks
-shipped with the package are named by their file stem (`short`, `paper`); anything else is a path.
+A track is a TOML file with a `[[gate]]` table per gate, in race order (see `common/tracks/paper.toml`). The
+tracks shipped with the package are named by their file stem (`short`, `paper`); anything else is a path. The
+virtual pilot flies them, the demo scores a flight against them and the dashboard draws their gates, so the
+model lives here, shared, rather than in any one of those.
 """
 
 from __future__ import annotations

@@ -1,0 +1,5 @@
+import sys
+
+from services.foxglove.main import main
+
+sys.exit(main())

@@ -1,0 +1,5 @@
+import sys
+
+from services.rc.main import main
+
+sys.exit(main())
