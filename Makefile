@@ -6,11 +6,11 @@ STAMP  := $(VENV)/.installed
 
 .PHONY: demo run test lint models schemas bench clean browser train-deps
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml Makefile
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --upgrade --quiet pip
 	# what the demo, the services and the tests need; no torch (training only: make train-deps)
-	$(BIN)/python -m pip install --quiet -e '.[vision,report,dashboard,study,test]'
+	$(BIN)/python -m pip install --quiet -e '.[vision,report,dashboard,study,foxglove,test]'
 	touch $(STAMP)
 
 # torch for `omnirace gesture train`, the CPU build: from PyPI alone, Linux x86-64 resolves torch to the CUDA
