@@ -306,6 +306,21 @@ def test_a_gone_arbiter_hovers_at_once() -> None:
     assert r.ap.writes[-1] == (100.12, "velocity", (0.0, 0.0, 0.0, 0.0))
 
 
+def test_a_gone_rc_service_hovers_at_once_and_its_liveliness_name_is_its_source() -> None:
+    """flightlink watches the rc service's liveliness as the arbiter's: the name it hears must be the source it
+    follows, or a killed rc service would be flown on until the silence timeout."""
+    from common.keys import Service
+
+    assert CommandSource(Service.RC.value) is CommandSource.RC
+    assert CommandSource(Service.ARBITER.value) is CommandSource.ARBITER
+    r = Rig()
+    rc = Sender(CommandSource.RC, session=9)
+    r.at(100.1).send(rc, forward=1.0)
+    assert r.ap.writes[-1][1:] == ("velocity", (1.0, 0.0, 0.0, 0.0))
+    r.at(100.12).ctl.source_gone(CommandSource.RC)
+    assert r.ap.writes[-1] == (100.12, "velocity", (0.0, 0.0, 0.0, 0.0))
+
+
 # ---------------------------------------------------------------------------------------------------------
 # Admission and the queues
 
